@@ -1,0 +1,81 @@
+"""Parquet files with grabdata schemas: validated, deterministic, atomic writes and migrating reads.
+
+Files carry ``grabdata.schema = "<table>/<version>"`` and ``grabdata.version`` in
+their key-value metadata. Hive partition keys (``subject=s1/object=mug/...``)
+live in the directory names, not inside the files; :func:`read_table` puts them
+back as columns.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.dataset as ds
+import pyarrow.parquet as pq
+
+from grabdata import schema as schemas
+from grabdata.errors import SchemaError
+from grabdata.io.atomic import atomic_path
+
+__all__ = ["write_table", "read_table", "read_schema_tag", "PARQUET_OPTIONS"]
+
+# One set of writer options for every file, so that the same table always gives the
+# same bytes: zstd (good ratio, fast decode), dictionary pages for dictionary columns,
+# statistics kept so that readers can skip row groups when filtering.
+PARQUET_OPTIONS = dict(compression="zstd", compression_level=3, row_group_size=1 << 20, write_statistics=True)
+
+
+def write_table(table: pa.Table, path: str | os.PathLike[str], schema: schemas.Schema) -> None:
+    """Validate ``table`` against ``schema`` (partition keys excluded) and write it atomically."""
+    table = schema.validate(table, with_partition=False)
+    with atomic_path(path) as tmp:
+        pq.write_table(table, tmp, **PARQUET_OPTIONS)
+
+
+def read_schema_tag(path: str | os.PathLike[str]) -> tuple[str, str | None]:
+    """``(schema tag, grabdata version)`` recorded in a Parquet file's metadata."""
+    meta = pq.read_schema(path).metadata or {}
+    tag = meta.get(schemas.SCHEMA_KEY.encode())
+    if tag is None:
+        raise SchemaError(f"{path}: no {schemas.SCHEMA_KEY} metadata; not written by grabdata")
+    by = meta.get(schemas.VERSION_KEY.encode())
+    return tag.decode(), by.decode() if by else None
+
+
+def read_table(path: str | os.PathLike[str], table: str, *, filter=None, columns: list[str] | None = None) -> pa.Table:
+    """Read one file or a hive-partitioned folder of ``table`` files, migrated to the latest version.
+
+    Every file's schema tag is checked: files of another table are refused, files
+    of a newer version raise SchemaVersionError naming the grabdata that wrote
+    them, older ones are migrated. ``filter`` is a ``pyarrow.compute`` expression
+    (partition keys included), ``columns`` a projection applied after migration.
+    """
+    path = Path(path)
+    files = [path] if path.is_file() else sorted(p for p in path.rglob("*.parquet") if not p.name.startswith("."))
+    latest = schemas.load(table)
+    if not files:
+        return latest.arrow(with_partition=path.is_dir()).empty_table()
+    parts = []
+    for f in files:
+        tag, by = read_schema_tag(f)
+        name, _ = schemas.parse_tag(tag)
+        if name != table:
+            raise SchemaError(f"{f}: holds table {name!r}, expected {table!r}")
+        part = ds.dataset(f, format="parquet", partitioning=None).to_table(filter=None)
+        for key, value in _partition_values(f, path, latest.partition):
+            part = part.append_column(key, pa.array([value] * part.num_rows, pa.string()))
+        part = schemas.migrate(part, tag, written_by=by, origin=str(f))
+        if filter is not None:
+            part = part.filter(filter)
+        parts.append(part)
+    out = pa.concat_tables(parts, promote_options="permissive") if len(parts) > 1 else parts[0]
+    return out.select(columns) if columns else out
+
+
+def _partition_values(file: Path, base: Path, keys: tuple[str, ...]) -> list[tuple[str, str]]:
+    """Hive ``key=value`` pairs of ``file``'s folders below ``base`` (or above the file when it is the base)."""
+    folders = file.parent.relative_to(base).parts if base.is_dir() else file.parent.parts[-len(keys):] if keys else ()
+    found = dict(p.split("=", 1) for p in folders if "=" in p)
+    return [(k, found[k]) for k in keys if k in found]

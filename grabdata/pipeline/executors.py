@@ -1,0 +1,101 @@
+"""Executors: where work units run. One small interface, a local process pool and Ray.
+
+An executor maps a top-level function over argument tuples and yields the
+results as they finish (in any order: the runner commits each one as it comes,
+and the manifest it writes is sorted, so the order never shows in the output).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from typing import Any, Protocol
+
+from grabdata.errors import InputError
+
+__all__ = ["Executor", "LocalExecutor", "RayExecutor", "make_executor", "EXECUTORS"]
+
+
+class Executor(Protocol):
+    name: str
+
+    def map_unordered(self, fn: Callable[..., Any], args: Sequence[tuple]) -> Iterator[Any]: ...
+
+    def close(self) -> None: ...
+
+
+class LocalExecutor:
+    """A process pool over work units on this machine (the default: all cores).
+
+    With one worker, or one unit, work runs in this process: no start-up cost, and
+    tracebacks stay readable.
+    """
+
+    name = "local"
+
+    def __init__(self, workers: int | None = None):
+        self.workers = max(1, workers or os.cpu_count() or 1)
+
+    def map_unordered(self, fn, args):
+        if self.workers == 1 or len(args) <= 1:
+            for a in args:
+                yield fn(*a)
+            return
+        with ProcessPoolExecutor(max_workers=min(self.workers, len(args))) as pool:
+            futures = [pool.submit(fn, *a) for a in args]
+            for fut in as_completed(futures):
+                yield fut.result()
+
+    def close(self) -> None:
+        pass
+
+
+class RayExecutor:
+    """Ray tasks, on a local Ray instance or a cluster (``address``; needs the extra ``grabdata[ray]``).
+
+    Workers must see the dataset root at the same path (a shared file system on a
+    cluster): they write their staged outputs there and the driver commits them.
+    """
+
+    name = "ray"
+
+    def __init__(self, address: str | None = None, workers: int | None = None):
+        try:
+            import ray
+        except ImportError:
+            raise InputError("the Ray executor needs Ray: pip install 'grabdata[ray]'") from None
+        self._ray = ray
+        self._owns = not ray.is_initialized()
+        if self._owns:
+            kwargs: dict[str, Any] = dict(include_dashboard=False, log_to_driver=False, configure_logging=False)
+            if address:
+                kwargs["address"] = address
+            else:
+                kwargs["num_cpus"] = workers or os.cpu_count() or 1
+            ray.init(**kwargs)
+
+    def map_unordered(self, fn, args):
+        ray = self._ray
+        remote = ray.remote(num_cpus=1)(fn)
+        pending = [remote.remote(*a) for a in args]
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            yield ray.get(done[0])
+
+    def close(self) -> None:
+        if self._owns:
+            self._ray.shutdown()
+
+
+EXECUTORS = {"local": LocalExecutor, "ray": RayExecutor}
+
+
+def make_executor(name: str = "local", *, workers: int | None = None, address: str | None = None) -> Executor:
+    if name == "local":
+        if address:
+            raise InputError("--address is for the Ray executor: add --executor ray")
+        return LocalExecutor(workers)
+    if name == "ray":
+        return RayExecutor(address=address, workers=workers)
+    raise InputError(f"unknown executor {name!r}; choose one of: {', '.join(EXECUTORS)}")

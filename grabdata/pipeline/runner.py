@@ -1,0 +1,149 @@
+"""The runner: plan a stage's work units, skip the up-to-date ones, run the rest, commit each result.
+
+A unit is up to date when the manifest holds its artifacts with the same input
+hashes and the same config hash. Results are committed one by one as they come
+back, so a run killed halfway keeps what it finished, and running it again
+ends with the same manifest as an uninterrupted run.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+from grabdata import __version__
+from grabdata.errors import InputError
+from grabdata.pipeline.executors import Executor, LocalExecutor
+from grabdata.pipeline.stage import Stage, WorkUnit, get_stage, run_unit
+from grabdata.store import Store, hash_config
+
+__all__ = ["StageReport", "load_config", "run_pipeline", "run_stage", "stage_config_hash"]
+
+
+@dataclass
+class StageReport:
+    """What one stage did: units planned, skipped as up to date, run, and failed (key → error)."""
+
+    stage: str
+    planned: int = 0
+    skipped: list[str] = field(default_factory=list)
+    ran: list[str] = field(default_factory=list)
+    failed: dict[str, str] = field(default_factory=dict)
+    notes: dict[str, list[str]] = field(default_factory=dict)
+
+    def to_json(self) -> dict:
+        return {
+            "stage": self.stage,
+            "planned": self.planned,
+            "skipped": sorted(self.skipped),
+            "ran": sorted(self.ran),
+            "failed": dict(sorted(self.failed.items())),
+            "notes": dict(sorted(self.notes.items())),
+        }
+
+
+def stage_config_hash(stage: Stage, params: Mapping[str, Any]) -> str:
+    """The hash that decides, with the inputs, whether a unit's outputs are current."""
+    return hash_config({"stage": stage.name, "stage_version": stage.version, "params": dict(params)})
+
+
+def _up_to_date(store: Store, stage: Stage, unit: WorkUnit, config_hash: str) -> bool:
+    done = store.find(stage=stage.name, unit=unit.key)
+    return bool(done) and all(a.config_hash == config_hash and a.inputs == dict(unit.inputs) for a in done)
+
+
+def run_stage(
+    stage: Stage | str,
+    store: Store,
+    params: Mapping[str, Any],
+    *,
+    executor: Executor | None = None,
+    progress: bool = True,
+    units: list[WorkUnit] | None = None,
+) -> StageReport:
+    """Run one stage over ``store`` (holding its lock throughout) and report what happened."""
+    stage = get_stage(stage) if isinstance(stage, str) else stage
+    executor = executor or LocalExecutor()
+    report = StageReport(stage.name)
+    with store.lock():
+        store.clear_staging()
+        units = stage.plan(store, params) if units is None else units
+        report.planned = len(units)
+        config_hash = stage_config_hash(stage, params)
+        todo = []
+        for unit in units:
+            if _up_to_date(store, stage, unit, config_hash):
+                report.skipped.append(unit.key)
+            else:
+                todo.append(unit)
+        by_key = {u.key: u for u in todo}
+        args = [(stage.name, u, str(store.staging(u.key)), dict(params)) for u in todo]
+        with Progress(
+            TextColumn(f"[bold]{stage.name}[/bold]"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TimeElapsedColumn(),
+            TimeRemainingColumn(),
+            TextColumn("{task.fields[last]}"),
+            disable=not progress or not todo,
+            transient=False,
+        ) as bar:
+            task = bar.add_task(stage.name, total=len(todo), last="")
+            for result in executor.map_unordered(run_unit, args):
+                if result.error is not None:
+                    report.failed[result.key] = result.error
+                else:
+                    unit = by_key[result.key]
+                    artifacts = [
+                        replace(a, inputs=dict(unit.inputs), config_hash=config_hash, grabdata_version=__version__)
+                        for a in result.artifacts
+                    ]
+                    store.commit(Path(result.staged), artifacts, replace_unit=(stage.name, unit.key))
+                    report.ran.append(result.key)
+                if result.notes:
+                    report.notes[result.key] = list(result.notes)
+                bar.update(task, advance=1, last=result.key)
+        store.clear_staging()
+    return report
+
+
+def load_config(path: str | Path) -> dict[str, Any]:
+    """Read a pipeline TOML file: ``[pipeline] stages = [...]`` and one table of parameters per stage."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: no such pipeline config; see pipelines/ for examples")
+    try:
+        config = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(f"{path}: not valid TOML ({exc})") from exc
+    stages = config.get("pipeline", {}).get("stages")
+    if not isinstance(stages, list) or not stages:
+        raise InputError(f"{path}: needs [pipeline] stages = [\"ingest\", ...]")
+    for name in stages:
+        try:
+            get_stage(name)
+        except KeyError as exc:
+            raise InputError(f"{path}: {exc.args[0]}") from None
+    return config
+
+
+def run_pipeline(
+    config: str | Path | Mapping[str, Any],
+    root: str | Path,
+    *,
+    executor: Executor | None = None,
+    progress: bool = True,
+) -> list[StageReport]:
+    """Run every stage of a pipeline config, in order, over the dataset ``root``."""
+    if not isinstance(config, Mapping):
+        config = load_config(config)
+    store = Store(root)
+    reports = []
+    for name in config["pipeline"]["stages"]:
+        reports.append(run_stage(name, store, config.get(name, {}), executor=executor, progress=progress))
+    return reports

@@ -1,0 +1,273 @@
+"""The dataset root: its layout, the manifest, the writer lock, staging and atomic commits.
+
+A root looks like::
+
+    ROOT/
+      manifest.json            every artifact: path, table, schema, hashes, config hash
+      markers/subject=s1/object=mug/intent=pass/s1_mug_pass_1.parquet
+      sequences/subject=s1/.../s1_mug_pass_1.parquet
+      mcap/s1_mug_pass_1.mcap
+      recordings/s1_mug_pass_1.rrd   (views, written by ``grabdata view``; not in the manifest)
+      .lock                    held by the process that writes; says who holds it
+      .staging/                work in progress; never read, cleared by the next writer
+
+Stages write their outputs into a staging folder, then :meth:`Store.commit`
+moves them into place (``os.replace`` within one file system) and rewrites the
+manifest atomically, all under the lock. A crash before the manifest is rewritten
+leaves at most files that no manifest entry names; the next run writes the same
+bytes over them. The manifest holds no timestamps: the same inputs and config
+give a byte-identical manifest.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import hashlib
+import json
+import os
+import shutil
+import socket
+import sys
+import time
+from collections.abc import Iterable, Iterator
+from dataclasses import asdict, dataclass, field
+from pathlib import Path, PurePosixPath
+
+from grabdata import __version__
+from grabdata.errors import StoreError
+from grabdata.io.atomic import atomic_write_bytes
+
+__all__ = ["Artifact", "Store", "sha256_file", "hash_config"]
+
+MANIFEST = "manifest.json"
+MANIFEST_FORMAT = "grabdata.manifest/1"
+LOCK = ".lock"
+STAGING = ".staging"
+HASH_CHUNK = 1 << 22  # bytes read at a time while hashing
+
+
+def sha256_file(path: str | os.PathLike[str]) -> str:
+    """Hex SHA-256 of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        while chunk := fh.read(HASH_CHUNK):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def hash_config(config: object) -> str:
+    """Hex SHA-256 of a JSON-serialisable config, independent of key order."""
+    blob = json.dumps(config, sort_keys=True, separators=(",", ":"), default=str).encode()
+    return hashlib.sha256(blob).hexdigest()
+
+
+@dataclass(frozen=True)
+class Artifact:
+    """One manifest entry: a file in the root and where it came from.
+
+    ``path`` is relative to the root (POSIX separators); ``inputs`` maps each input's
+    name to its SHA-256; ``unit`` is the work unit (a sequence id) that produced it.
+    """
+
+    path: str
+    table: str
+    schema: str
+    sha256: str
+    size: int
+    stage: str
+    unit: str
+    inputs: dict[str, str] = field(default_factory=dict)
+    config_hash: str = ""
+    grabdata_version: str = __version__
+
+    def to_json(self) -> dict:
+        d = asdict(self)
+        d["inputs"] = dict(sorted(self.inputs.items()))
+        return d
+
+
+def _safe_relpath(path: str, root: Path) -> str:
+    """``path`` as a normalised relative POSIX path inside ``root``; refuses any path that leaves it."""
+    p = PurePosixPath(str(path).replace("\\", "/"))
+    if p.is_absolute() or ".." in p.parts or not p.parts or p.parts[0] in (STAGING, MANIFEST, LOCK):
+        raise StoreError(f"{root}: manifest path {path!r} is outside the dataset root or reserved; refusing it")
+    return str(p)
+
+
+class Store:
+    """A dataset root on disk.
+
+    State it owns: the manifest (loaded lazily, rewritten by :meth:`commit`) and the
+    writer lock (held inside :meth:`lock`). Reading needs no lock.
+    """
+
+    def __init__(self, root: str | os.PathLike[str]):
+        self.root = Path(root)
+
+    # --- reading -----------------------------------------------------------------------
+    @property
+    def manifest_path(self) -> Path:
+        return self.root / MANIFEST
+
+    def artifacts(self) -> dict[str, Artifact]:
+        """Every manifest entry, by path."""
+        path = self.manifest_path
+        if not path.exists():
+            return {}
+        try:
+            doc = json.loads(path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise StoreError(f"{path}: manifest is not valid JSON ({exc}); restore it or re-run the pipeline into a new root") from exc
+        if doc.get("format") != MANIFEST_FORMAT:
+            raise StoreError(f"{path}: unknown manifest format {doc.get('format')!r}; this grabdata {__version__} reads {MANIFEST_FORMAT}")
+        out = {}
+        for rel, entry in doc.get("artifacts", {}).items():
+            rel = _safe_relpath(rel, self.root)
+            try:
+                out[rel] = Artifact(**{**entry, "path": rel})
+            except TypeError as exc:
+                raise StoreError(f"{path}: bad entry for {rel!r} ({exc})") from exc
+        return out
+
+    def find(self, *, stage: str | None = None, unit: str | None = None, table: str | None = None) -> list[Artifact]:
+        """Manifest entries matching every given field, sorted by path."""
+        return [
+            a
+            for _, a in sorted(self.artifacts().items())
+            if (stage is None or a.stage == stage) and (unit is None or a.unit == unit) and (table is None or a.table == table)
+        ]
+
+    def path(self, rel: str) -> Path:
+        return self.root / _safe_relpath(rel, self.root)
+
+    def exists(self) -> bool:
+        return self.manifest_path.exists()
+
+    # --- writing -----------------------------------------------------------------------
+    @contextlib.contextmanager
+    def lock(self, *, timeout: float | None = None, poll: float = 0.2) -> Iterator[None]:
+        """Hold the root's writer lock; a second writer waits (up to ``timeout`` s) or fails naming the holder."""
+        self.root.mkdir(parents=True, exist_ok=True)
+        fh = open(self.root / LOCK, "a+")
+        try:
+            deadline = None if timeout is None else time.monotonic() + timeout
+            told = False
+            while True:
+                try:
+                    fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+                    break
+                except BlockingIOError:
+                    holder = self._holder()
+                    if deadline is not None and time.monotonic() >= deadline:
+                        raise StoreError(f"{self.root} is locked by {holder}; wait for it to finish, or stop it") from None
+                    if not told:
+                        print(f"grabdata: waiting for {self.root}, locked by {holder}", file=sys.stderr)
+                        told = True
+                    time.sleep(poll)
+            fh.seek(0)
+            fh.truncate()
+            fh.write(f"pid {os.getpid()} on {socket.gethostname()}: {' '.join(sys.argv)[:200]}\n")
+            fh.flush()
+            yield
+        finally:
+            with contextlib.suppress(OSError):
+                fh.seek(0)
+                fh.truncate()
+            fcntl.flock(fh.fileno(), fcntl.LOCK_UN)
+            fh.close()
+
+    def _holder(self) -> str:
+        try:
+            text = (self.root / LOCK).read_text().strip()
+        except OSError:
+            text = ""
+        return text or "another process"
+
+    def staging(self, unit: str) -> Path:
+        """An empty staging folder for one work unit (its contents mirror the root's layout)."""
+        folder = self.root / STAGING / hashlib.sha256(unit.encode()).hexdigest()[:16]
+        shutil.rmtree(folder, ignore_errors=True)
+        folder.mkdir(parents=True)
+        return folder
+
+    def clear_staging(self) -> None:
+        """Remove what crashed writers left behind (call under the lock)."""
+        shutil.rmtree(self.root / STAGING, ignore_errors=True)
+
+    def commit(self, staged: Path, artifacts: Iterable[Artifact], *, replace_unit: tuple[str, str] | None = None) -> None:
+        """Move ``artifacts`` from the ``staged`` folder into the root and record them (call under the lock).
+
+        ``replace_unit = (stage, unit)`` first drops that unit's previous entries (and
+        files that the new outputs do not overwrite), so a re-run unit never leaves
+        stale artifacts behind.
+        """
+        current = self.artifacts()
+        new = {_safe_relpath(a.path, self.root): a for a in artifacts}
+        for rel in new:
+            if not (staged / rel).is_file():
+                raise StoreError(f"commit of {rel!r}: the staged file is missing from {staged}")
+        stale = []
+        if replace_unit is not None:
+            stage, unit = replace_unit
+            stale = [rel for rel, a in current.items() if a.stage == stage and a.unit == unit and rel not in new]
+            for rel in stale:
+                current.pop(rel)
+        for rel in new:
+            dest = self.root / rel
+            dest.parent.mkdir(parents=True, exist_ok=True)
+            os.replace(staged / rel, dest)
+        current.update(new)
+        self._write_manifest(current)
+        for rel in stale:
+            with contextlib.suppress(FileNotFoundError):
+                (self.root / rel).unlink()
+        shutil.rmtree(staged, ignore_errors=True)
+
+    def _write_manifest(self, artifacts: dict[str, Artifact]) -> None:
+        doc = {
+            "format": MANIFEST_FORMAT,
+            "artifacts": {rel: artifacts[rel].to_json() for rel in sorted(artifacts)},
+        }
+        atomic_write_bytes(self.manifest_path, (json.dumps(doc, indent=1, sort_keys=True) + "\n").encode())
+
+    # --- checking ----------------------------------------------------------------------
+    def validate(self, *, deep: bool = True) -> list[str]:
+        """Every problem in the root, one line each (empty when all is well).
+
+        Checks that each manifest entry's file exists, has the recorded size and
+        SHA-256, and (``deep``) that Parquet files read back through their schema.
+        Files in table folders that no entry names are reported as orphans.
+        """
+        from grabdata.io import parquet  # local: keeps ``import grabdata.store`` light
+
+        problems: list[str] = []
+        try:
+            entries = self.artifacts()
+        except StoreError as exc:
+            return [str(exc)]
+        if not self.exists():
+            return [f"{self.root}: no {MANIFEST}; is this a grabdata root? (create one with 'grabdata ingest')"]
+        for rel, a in entries.items():
+            p = self.root / rel
+            if not p.is_file():
+                problems.append(f"{rel}: missing (recorded by stage {a.stage} for {a.unit})")
+                continue
+            if p.stat().st_size != a.size or sha256_file(p) != a.sha256:
+                problems.append(f"{rel}: content differs from the manifest (size or sha256); re-run the stage '{a.stage}'")
+                continue
+            if deep and rel.endswith(".parquet"):
+                try:
+                    tag, _ = parquet.read_schema_tag(p)
+                    if tag != a.schema:
+                        problems.append(f"{rel}: file says schema {tag}, manifest says {a.schema}")
+                    parquet.read_table(p, a.table)
+                except Exception as exc:  # report, do not stop: validate lists every problem
+                    problems.append(f"{rel}: {exc}")
+        tracked = set(entries)
+        for p in sorted(self.root.rglob("*")):
+            rel = p.relative_to(self.root).as_posix()
+            top = rel.split("/", 1)[0]
+            if p.is_file() and top not in (STAGING, MANIFEST, LOCK, "recordings") and rel not in tracked:
+                problems.append(f"{rel}: not in the manifest (left by an interrupted run?); re-run the pipeline or delete it")
+        return problems

@@ -1,0 +1,140 @@
+"""The dataset root: manifest, lock, atomic commits, validation."""
+
+import json
+import multiprocessing as mp
+import os
+import time
+
+import pytest
+
+from grabdata.errors import StoreError
+from grabdata.io.atomic import atomic_path
+from grabdata.store import Artifact, Store, sha256_file
+
+
+def stage_file(store, unit, rel, data=b"hello"):
+    staged = store.staging(unit)
+    (staged / rel).parent.mkdir(parents=True, exist_ok=True)
+    (staged / rel).write_bytes(data)
+    art = Artifact(path=rel, table="blob", schema="blob/1", sha256=sha256_file(staged / rel), size=len(data), stage="test", unit=unit, inputs={"x": "1"})
+    return staged, art
+
+
+def test_commit_moves_files_and_records_them(tmp_path):
+    store = Store(tmp_path)
+    with store.lock():
+        staged, art = stage_file(store, "u1", "blobs/a.bin")
+        store.commit(staged, [art])
+    assert (tmp_path / "blobs/a.bin").read_bytes() == b"hello"
+    assert store.artifacts()["blobs/a.bin"] == art
+    assert not staged.exists()
+    doc = json.loads((tmp_path / "manifest.json").read_text())
+    assert list(doc["artifacts"]) == ["blobs/a.bin"]
+
+
+def test_manifest_is_independent_of_commit_order(tmp_path):
+    roots = []
+    for order in (["a", "b", "c"], ["c", "a", "b"]):
+        store = Store(tmp_path / "".join(order))
+        with store.lock():
+            for u in order:
+                staged, art = stage_file(store, u, f"blobs/{u}.bin", u.encode())
+                store.commit(staged, [art])
+        roots.append((store.root / "manifest.json").read_bytes())
+    assert roots[0] == roots[1]
+
+
+def test_recommitting_a_unit_drops_its_stale_artifacts(tmp_path):
+    store = Store(tmp_path)
+    with store.lock():
+        staged, a = stage_file(store, "u1", "blobs/old.bin")
+        store.commit(staged, [a])
+        staged, b = stage_file(store, "u1", "blobs/new.bin")
+        store.commit(staged, [b], replace_unit=("test", "u1"))
+    assert set(store.artifacts()) == {"blobs/new.bin"}
+    assert not (tmp_path / "blobs/old.bin").exists()
+
+
+@pytest.mark.parametrize("bad", ["../escape.bin", "/etc/passwd", "a/../../b", ".staging/x"])
+def test_paths_leaving_the_root_are_refused(tmp_path, bad):
+    store = Store(tmp_path)
+    with pytest.raises(StoreError, match="outside the dataset root"):
+        store.path(bad)
+    doc = {"format": "grabdata.manifest/1", "artifacts": {bad: {"table": "t", "schema": "t/1", "sha256": "0", "size": 0, "stage": "s", "unit": "u"}}}
+    (tmp_path / "manifest.json").write_text(json.dumps(doc))
+    with pytest.raises(StoreError, match="outside the dataset root"):
+        store.artifacts()
+
+
+def test_validate_names_missing_changed_and_orphan_files(tmp_path):
+    store = Store(tmp_path)
+    with store.lock():
+        for u in ("a", "b"):
+            staged, art = stage_file(store, u, f"blobs/{u}.bin", u.encode())
+            store.commit(staged, [art])
+    assert store.validate() == []
+    (tmp_path / "blobs/a.bin").write_bytes(b"changed")
+    (tmp_path / "blobs/b.bin").unlink()
+    (tmp_path / "blobs/orphan.bin").write_bytes(b"?")
+    problems = "\n".join(store.validate())
+    assert "blobs/a.bin: content differs" in problems
+    assert "blobs/b.bin: missing" in problems
+    assert "blobs/orphan.bin: not in the manifest" in problems
+
+
+def test_atomic_path_leaves_nothing_when_the_writer_fails(tmp_path):
+    target = tmp_path / "out.bin"
+    target.write_bytes(b"old")
+    with pytest.raises(RuntimeError):
+        with atomic_path(target) as tmp:
+            tmp.write_bytes(b"half")
+            raise RuntimeError("disk full")
+    assert target.read_bytes() == b"old"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.bin"]
+
+
+def _hold_lock(root, ready, release):
+    with Store(root).lock():
+        ready.set()
+        release.wait(10)
+
+
+def test_a_second_writer_waits_or_names_the_holder(tmp_path):
+    ctx = mp.get_context("spawn")
+    ready, release = ctx.Event(), ctx.Event()
+    p = ctx.Process(target=_hold_lock, args=(str(tmp_path), ready, release))
+    p.start()
+    try:
+        assert ready.wait(30)
+        with pytest.raises(StoreError, match=rf"locked by pid {p.pid}"):
+            with Store(tmp_path).lock(timeout=0.3):
+                pass
+        release.set()
+        t0 = time.monotonic()
+        with Store(tmp_path).lock(timeout=20):
+            pass
+        assert time.monotonic() - t0 < 20
+    finally:
+        release.set()
+        p.join(10)
+
+
+def _commit_many(root, prefix, n):
+    store = Store(root)
+    for i in range(n):
+        with store.lock():
+            staged, art = stage_file(store, f"{prefix}{i}", f"blobs/{prefix}{i}.bin", os.urandom(64))
+            store.commit(staged, [art])
+
+
+def test_two_processes_writing_one_root_never_corrupt_it(tmp_path):
+    ctx = mp.get_context("spawn")
+    procs = [ctx.Process(target=_commit_many, args=(str(tmp_path), p, 15)) for p in ("a", "b")]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join(60)
+        assert p.exitcode == 0
+    store = Store(tmp_path)
+    assert len(store.artifacts()) == 30
+    assert store.validate() == []
