@@ -81,34 +81,36 @@ def run_stage(
                 report.skipped.append(unit.key)
             else:
                 todo.append(unit)
-        by_key = {u.key: u for u in todo}
-        args = [(stage.name, u, str(store.staging(u.key)), dict(params)) for u in todo]
-        with Progress(
-            TextColumn(f"[bold]{stage.name}[/bold]"),
-            BarColumn(),
-            MofNCompleteColumn(),
-            TimeElapsedColumn(),
-            TimeRemainingColumn(),
-            TextColumn("{task.fields[last]}"),
-            disable=not progress or not todo,
-            transient=False,
-        ) as bar:
-            task = bar.add_task(stage.name, total=len(todo), last="")
-            for result in executor.map_unordered(run_unit, args):
-                if result.error is not None:
-                    report.failed[result.key] = result.error
-                else:
-                    unit = by_key[result.key]
-                    artifacts = [
-                        replace(a, inputs=dict(unit.inputs), config_hash=config_hash, grabdata_version=__version__)
-                        for a in result.artifacts
-                    ]
-                    store.commit(Path(result.staged), artifacts, replace_unit=(stage.name, unit.key))
-                    report.ran.append(result.key)
-                if result.notes:
-                    report.notes[result.key] = list(result.notes)
-                bar.update(task, advance=1, last=result.key)
-        store.clear_staging()
+        try:
+            by_key = {u.key: u for u in todo}
+            args = [(stage.name, u, str(store.staging(u.key)), dict(params)) for u in todo]
+            with Progress(
+                TextColumn(f"[bold]{stage.name}[/bold]"),
+                BarColumn(),
+                MofNCompleteColumn(),
+                TimeElapsedColumn(),
+                TimeRemainingColumn(),
+                TextColumn("{task.fields[last]}"),
+                disable=not progress or not todo,
+                transient=False,
+            ) as bar:
+                task = bar.add_task(stage.name, total=len(todo), last="")
+                for result in executor.map_unordered(run_unit, args):
+                    if result.error is not None:
+                        report.failed[result.key] = result.error
+                    else:
+                        unit = by_key[result.key]
+                        artifacts = [
+                            replace(a, inputs=dict(unit.inputs), config_hash=config_hash, grabdata_version=__version__)
+                            for a in result.artifacts
+                        ]
+                        store.commit(Path(result.staged), artifacts, replace_unit=(stage.name, unit.key))
+                        report.ran.append(result.key)
+                    if result.notes:
+                        report.notes[result.key] = list(result.notes)
+                    bar.update(task, advance=1, last=result.key)
+        finally:
+            store.clear_staging()
     return report
 
 

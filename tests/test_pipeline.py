@@ -1,0 +1,146 @@
+"""The runner: skip what is current, re-run what changed, resume after a crash with the same hashes."""
+
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from grabdata.pipeline.executors import LocalExecutor, make_executor
+from grabdata.pipeline.runner import load_config, run_stage
+from grabdata.pipeline.stage import STAGES, Stage, WorkUnit
+from grabdata.errors import InputError
+from grabdata.store import Artifact, Store, sha256_file
+
+
+def plan_upper(store, params):
+    units = []
+    for p in sorted(Path(params["src"]).glob("*.txt")):
+        units.append(WorkUnit(key=p.stem, inputs={"txt": sha256_file(p)}, payload={"path": str(p)}))
+    return units
+
+
+def run_upper(unit, staging, params):
+    text = Path(unit.payload["path"]).read_text()
+    if text.startswith("bad"):
+        from grabdata.errors import InputError
+
+        raise InputError(f"{unit.payload['path']}: starts with 'bad'")
+    rel = f"upper/{unit.key}.txt"
+    (staging / "upper").mkdir(parents=True, exist_ok=True)
+    (staging / rel).write_text(text.upper() * params.get("repeat", 1))
+    return [Artifact(rel, "upper", "upper/1", sha256_file(staging / rel), (staging / rel).stat().st_size, "upper", unit.key)], []
+
+
+UPPER = STAGES.setdefault("upper", Stage("upper", 1, plan_upper, run_upper))
+
+
+@pytest.fixture
+def src(tmp_path):
+    d = tmp_path / "src"
+    d.mkdir()
+    for i in range(5):
+        (d / f"f{i}.txt").write_text(f"text {i}\n")
+    return d
+
+
+def test_second_run_skips_everything_and_changes_rerun_only_what_changed(tmp_path, src):
+    store = Store(tmp_path / "root")
+    params = {"src": str(src)}
+    first = run_stage(UPPER, store, params, executor=LocalExecutor(1), progress=False)
+    assert sorted(first.ran) == [f"f{i}" for i in range(5)] and not first.skipped
+    manifest = store.manifest_path.read_bytes()
+
+    again = run_stage(UPPER, store, params, executor=LocalExecutor(1), progress=False)
+    assert again.ran == [] and len(again.skipped) == 5
+    assert store.manifest_path.read_bytes() == manifest
+
+    (src / "f2.txt").write_text("changed\n")
+    changed = run_stage(UPPER, store, params, executor=LocalExecutor(1), progress=False)
+    assert changed.ran == ["f2"]
+    assert (store.root / "upper/f2.txt").read_text() == "CHANGED\n"
+
+    reconfigured = run_stage(UPPER, store, {**params, "repeat": 2}, executor=LocalExecutor(1), progress=False)
+    assert len(reconfigured.ran) == 5
+
+
+def test_a_bad_unit_is_reported_and_the_others_committed(tmp_path, src):
+    (src / "f3.txt").write_text("bad input\n")
+    store = Store(tmp_path / "root")
+    report = run_stage(UPPER, store, {"src": str(src)}, executor=LocalExecutor(1), progress=False)
+    assert list(report.failed) == ["f3"] and "starts with 'bad'" in report.failed["f3"]
+    assert len(report.ran) == 4
+    assert store.validate() == []
+
+
+def test_process_pool_gives_the_same_manifest_as_inline(tmp_path, src):
+    a, b = Store(tmp_path / "a"), Store(tmp_path / "b")
+    run_stage(UPPER, a, {"src": str(src)}, executor=LocalExecutor(1), progress=False)
+    run_stage(UPPER, b, {"src": str(src)}, executor=LocalExecutor(2), progress=False)
+    assert a.manifest_path.read_bytes() == b.manifest_path.read_bytes()
+
+
+CRASHING = textwrap.dedent(
+    """
+    import os, sys
+    sys.path.insert(0, {tests!r})
+    import test_pipeline as tp
+    from grabdata.store import Store
+    from grabdata.pipeline.runner import run_stage
+    from grabdata.pipeline.executors import LocalExecutor
+    real = Store.commit
+    count = 0
+    def commit(self, *a, **k):
+        global count
+        real(self, *a, **k)
+        count += 1
+        if count == 2:
+            os._exit(9)          # killed halfway: no cleanup, no finally blocks
+    Store.commit = commit
+    run_stage(tp.UPPER, Store({root!r}), {{"src": {src!r}}}, executor=LocalExecutor(1), progress=False)
+    """
+)
+
+
+def test_a_run_killed_halfway_resumes_to_the_same_hashes(tmp_path, src):
+    whole = Store(tmp_path / "whole")
+    run_stage(UPPER, whole, {"src": str(src)}, executor=LocalExecutor(1), progress=False)
+
+    root = tmp_path / "killed"
+    code = CRASHING.format(tests=str(Path(__file__).parent), root=str(root), src=str(src))
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert proc.returncode == 9, proc.stderr
+    killed = Store(root)
+    assert len(killed.artifacts()) == 2
+
+    report = run_stage(UPPER, killed, {"src": str(src)}, executor=LocalExecutor(1), progress=False)
+    assert len(report.skipped) == 2 and len(report.ran) == 3
+    assert killed.manifest_path.read_bytes() == whole.manifest_path.read_bytes()
+    assert killed.validate() == []
+    assert not (root / ".staging").exists()
+
+
+def test_config_errors_are_clear(tmp_path):
+    with pytest.raises(InputError, match="no such pipeline config"):
+        load_config(tmp_path / "missing.toml")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[pipeline]\nstages = ['ingest', 'teleport']\n")
+    with pytest.raises(InputError, match="unknown stage 'teleport'"):
+        load_config(bad)
+    bad.write_text("this is = not [toml")
+    with pytest.raises(InputError, match="not valid TOML"):
+        load_config(bad)
+
+
+def test_unknown_executor_is_an_input_error():
+    with pytest.raises(InputError, match="unknown executor"):
+        make_executor("slurm")
+    with pytest.raises(InputError, match="--executor ray"):
+        make_executor("local", address="auto")
+
+
+def test_shipped_pipeline_configs_load():
+    for path in sorted((Path(__file__).parent.parent / "pipelines").glob("*.toml")):
+        config = load_config(path)
+        assert config["pipeline"]["stages"]
