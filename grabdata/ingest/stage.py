@@ -1,0 +1,125 @@
+"""The ``ingest`` pipeline stage: plan one work unit per C3D file, turn each into tables and an MCAP.
+
+Parameters (``[ingest]`` in a pipeline TOML, or the ``grabdata ingest`` flags):
+
+``sources``  files or folders (searched recursively for ``*.c3d``)
+``subject``, ``object``, ``intent``  override what the file names say
+``mcap``     write one MCAP per sequence (default true)
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from grabdata import schema
+from grabdata.errors import InputError
+from grabdata.ingest.naming import infer_identity
+from grabdata.ingest.tables import analog_table, markers_table, sequence_row
+from grabdata.io import parquet
+from grabdata.io.c3d import read_c3d
+from grabdata.io.mcap import write_markers_mcap
+from grabdata.pipeline.stage import Stage, WorkUnit, register
+from grabdata.store import Artifact, Store, sha256_file
+
+__all__ = ["INGEST", "find_c3d_files", "plan_ingest"]
+
+C3D_SUFFIXES = (".c3d",)
+
+
+def find_c3d_files(sources: list[str | Path]) -> list[Path]:
+    """Every C3D file named or found (recursively) under ``sources``, sorted, without duplicates."""
+    found: list[Path] = []
+    for src in sources:
+        p = Path(src)
+        if p.is_dir():
+            found.extend(f for f in p.rglob("*") if f.is_file() and f.suffix.lower() in C3D_SUFFIXES)
+        elif p.is_file():
+            found.append(p)
+        else:
+            raise InputError(f"{p}: no such file or directory")
+    return sorted({f.resolve() for f in found})
+
+
+def partition_dir(table: str, ident) -> str:
+    return f"{table}/subject={ident.subject}/object={ident.object}/intent={ident.intent}"
+
+
+def plan_ingest(store: Store, params: Mapping[str, Any]) -> list[WorkUnit]:
+    sources = params.get("sources") or []
+    if not sources:
+        raise InputError("ingest needs sources: files or folders of C3D files")
+    units: dict[str, WorkUnit] = {}
+    for path in find_c3d_files(sources):
+        ident = infer_identity(path, subject=params.get("subject"), object=params.get("object"), intent=params.get("intent"))
+        if ident.sequence in units:
+            other = units[ident.sequence].payload["path"]
+            raise InputError(f"{path} and {other} both name sequence {ident.sequence}; pass --subject or rename one")
+        units[ident.sequence] = WorkUnit(
+            key=ident.sequence,
+            inputs={"c3d": sha256_file(path)},
+            payload={"path": str(path), "identity": ident},
+        )
+    return [units[k] for k in sorted(units)]
+
+
+def run_ingest(unit: WorkUnit, staging: Path, params: Mapping[str, Any]) -> tuple[list[Artifact], list[str]]:
+    """Read one C3D file and write its tables (and MCAP) below ``staging``."""
+    path = Path(unit.payload["path"])
+    ident = unit.payload["identity"]
+    rec = read_c3d(path)
+    seq = ident.sequence
+    outputs: list[tuple[str, str, str]] = []  # (relative path, table, schema tag)
+
+    def table_out(name: str, table) -> None:
+        s = schema.load(name)
+        rel = f"{partition_dir(name, ident)}/{seq}.parquet"
+        parquet.write_table(table, staging / rel, s)
+        outputs.append((rel, name, s.tag))
+
+    table_out("sequences", sequence_row(rec, ident, source=path.name, source_sha256=unit.inputs["c3d"]))
+    table_out("markers", markers_table(rec, seq))
+    analog = analog_table(rec, seq)
+    if analog is not None:
+        table_out("analog", analog)
+    if params.get("mcap", True):
+        rel = f"mcap/{seq}.mcap"
+        (staging / rel).parent.mkdir(parents=True, exist_ok=True)
+        times = np.arange(rec.n_frames, dtype=np.float64) / rec.rate
+        write_markers_mcap(staging / rel, times, rec.points, rec.labels, rec.residuals, sequence_metadata=_sequence_metadata(rec, ident))
+        outputs.append((rel, "markers", schema.load("markers").tag))
+
+    artifacts = [
+        Artifact(path=rel, table=table, schema=tag, sha256=sha256_file(staging / rel), size=(staging / rel).stat().st_size, stage="ingest", unit=seq)
+        for rel, table, tag in outputs
+    ]
+    notes = [f"renamed label {a!r} → {b!r}" for a, b in rec.renamed] + list(rec.warnings)
+    return artifacts, notes
+
+
+def _sequence_metadata(rec, ident) -> dict[str, str]:
+    return {
+        "sequence": ident.sequence,
+        "subject": ident.subject,
+        "object": ident.object,
+        "intent": ident.intent,
+        "action": ident.action,
+        "repetition": str(ident.repetition),
+        "rate": repr(float(rec.rate)),
+        "n_frames": str(rec.n_frames),
+        "source": Path(rec.path).name,
+    }
+
+
+INGEST = register(
+    Stage(
+        name="ingest",
+        version=1,
+        plan=plan_ingest,
+        run=run_ingest,
+        description="C3D files → sequences, markers, analog tables and MCAP streams",
+    )
+)

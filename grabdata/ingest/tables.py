@@ -1,0 +1,106 @@
+"""Arrow tables from a C3D recording: the long-form ``markers`` table, the ``sequences`` row, ``analog``.
+
+Long form (one row per frame and marker) is what pandas, duckdb and polars
+users filter and group; dictionary-encoded labels keep it small on disk.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pyarrow as pa
+
+from grabdata import schema
+from grabdata.ingest.naming import SequenceIdentity
+from grabdata.io.c3d import C3DRecording
+
+__all__ = ["markers_table", "sequence_row", "analog_table"]
+
+
+def _dictionary(indices: np.ndarray, values: list[str]) -> pa.DictionaryArray:
+    return pa.DictionaryArray.from_arrays(pa.array(indices, pa.int32()), pa.array(values, pa.string()))
+
+
+def _uniques(labels: tuple[str, ...]) -> tuple[np.ndarray, list[str]]:
+    """(M,) int32 indices into the sorted distinct labels (sorted: stable dictionary bytes)."""
+    values = sorted(set(labels))
+    lookup = {v: i for i, v in enumerate(values)}
+    return np.array([lookup[v] for v in labels], np.int32), values
+
+
+def markers_table(rec: C3DRecording, sequence: str) -> pa.Table:
+    """The ``markers`` table (partition keys excluded): T × M rows, frame-major.
+
+    Rows follow the file's label order within each frame; missing markers keep
+    their row with NaN coordinates and residual and a camera mask of 0.
+    """
+    T, M = rec.n_frames, rec.n_markers
+    frame = np.repeat(np.arange(T, dtype=np.int32), M)
+    time = frame.astype(np.float64) / rec.rate
+    model_idx, model_values = _uniques(rec.subjects)
+    marker_idx, marker_values = _uniques(rec.markers)
+    xyz = rec.points.reshape(T * M, 3)
+    return pa.table(
+        {
+            "sequence": _dictionary(np.zeros(T * M, np.int32), [sequence]),
+            "frame": frame,
+            "time": time,
+            "model": _dictionary(np.tile(model_idx, T), model_values),
+            "marker": _dictionary(np.tile(marker_idx, T), marker_values),
+            "x": np.ascontiguousarray(xyz[:, 0]),
+            "y": np.ascontiguousarray(xyz[:, 1]),
+            "z": np.ascontiguousarray(xyz[:, 2]),
+            "residual": rec.residuals.reshape(T * M),
+            "camera_mask": rec.camera_masks.reshape(T * M),
+        }
+    )
+
+
+def sequence_row(rec: C3DRecording, ident: SequenceIdentity, *, source: str, source_sha256: str) -> pa.Table:
+    """The one-row ``sequences`` table of a recording (partition keys excluded)."""
+    man = rec.manufacturer or {}
+    analog_channels = 0 if rec.analog is None else int(rec.analog.shape[1])
+    row = {
+        "sequence": ident.sequence,
+        "action": ident.action,
+        "repetition": ident.repetition,
+        "source": source,
+        "source_sha256": source_sha256,
+        "n_frames": rec.n_frames,
+        "n_markers": rec.n_markers,
+        "rate": float(rec.rate),
+        "duration": rec.n_frames / float(rec.rate),
+        "first_frame": int(rec.first_frame),
+        "models": sorted({s for s in rec.subjects if s}),
+        "processor": rec.processor,
+        "storage": rec.storage,
+        "units": rec.units,
+        "manufacturer_company": man.get("COMPANY", ""),
+        "manufacturer_software": man.get("SOFTWARE", ""),
+        "manufacturer_version": man.get("VERSION_LABEL", ""),
+        "analog_channels": analog_channels,
+        "analog_rate": float(rec.analog_rate) if analog_channels else 0.0,
+        "renamed_labels": [f"{a} -> {b}" for a, b in rec.renamed],
+        "warnings": list(rec.warnings),
+    }
+    return pa.Table.from_pylist([row], schema=schema.load("sequences").arrow(with_partition=False))
+
+
+def analog_table(rec: C3DRecording, sequence: str) -> pa.Table | None:
+    """The ``analog`` table (S × C rows, sample-major), or None when the file has no analog data."""
+    if rec.analog is None or rec.analog.size == 0:
+        return None
+    S, C = rec.analog.shape
+    sample = np.repeat(np.arange(S, dtype=np.int64), C)
+    channel_idx = np.arange(C, dtype=np.int32)
+    units = list(rec.analog_units) + [""] * (C - len(rec.analog_units))
+    unit_idx, unit_values = _uniques(tuple(units[:C]))
+    return pa.table(
+        {
+            "sequence": _dictionary(np.zeros(S * C, np.int32), [sequence]),
+            "sample": sample,
+            "time": sample.astype(np.float64) / float(rec.analog_rate),
+            "channel": _dictionary(np.tile(channel_idx, S), list(rec.analog_labels)),
+            "value": np.ascontiguousarray(rec.analog.reshape(S * C), dtype=np.float32),
+            "unit": _dictionary(np.tile(unit_idx, S), unit_values),
+        }
+    )
