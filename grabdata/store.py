@@ -34,26 +34,24 @@ from collections.abc import Iterable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path, PurePosixPath
 
+import blake3
+
 from grabdata import __version__
 from grabdata.errors import StoreError
 from grabdata.io.atomic import atomic_write_bytes
 
-__all__ = ["Artifact", "Store", "sha256_file", "hash_config"]
+__all__ = ["Artifact", "Store", "hash_file", "hash_config", "HASH_ALGORITHM"]
 
 MANIFEST = "manifest.json"
 MANIFEST_FORMAT = "grabdata.manifest/1"
 LOCK = ".lock"
 STAGING = ".staging"
-HASH_CHUNK = 1 << 22  # bytes read at a time while hashing
+HASH_ALGORITHM = "blake3"  # content hashes of artifacts and inputs, hex
 
 
-def sha256_file(path: str | os.PathLike[str]) -> str:
-    """Hex SHA-256 of a file's bytes."""
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        while chunk := fh.read(HASH_CHUNK):
-            h.update(chunk)
-    return h.hexdigest()
+def hash_file(path: str | os.PathLike[str]) -> str:
+    """Hex BLAKE3 of a file's bytes (the manifest's content hash; ~5 GB/s here, a fifth of SHA-256.s cost)."""
+    return blake3.blake3(max_threads=1).update_mmap(os.fspath(path)).hexdigest() if os.path.getsize(path) else blake3.blake3().hexdigest()
 
 
 def hash_config(config: object) -> str:
@@ -66,14 +64,14 @@ def hash_config(config: object) -> str:
 class Artifact:
     """One manifest entry: a file in the root and where it came from.
 
-    ``path`` is relative to the root (POSIX separators); ``inputs`` maps each input's
-    name to its SHA-256; ``unit`` is the work unit (a sequence id) that produced it.
+    ``path`` is relative to the root (POSIX separators); ``hash`` is the BLAKE3 of its
+    bytes; ``inputs`` maps each input's name to its hash; ``unit`` is the work unit (a sequence id) that produced it.
     """
 
     path: str
     table: str
     schema: str
-    sha256: str
+    hash: str
     size: int
     stage: str
     unit: str
@@ -227,6 +225,7 @@ class Store:
     def _write_manifest(self, artifacts: dict[str, Artifact]) -> None:
         doc = {
             "format": MANIFEST_FORMAT,
+            "hash": HASH_ALGORITHM,
             "artifacts": {rel: artifacts[rel].to_json() for rel in sorted(artifacts)},
         }
         atomic_write_bytes(self.manifest_path, (json.dumps(doc, indent=1, sort_keys=True) + "\n").encode())
@@ -236,7 +235,7 @@ class Store:
         """Every problem in the root, one line each (empty when all is well).
 
         Checks that each manifest entry's file exists, has the recorded size and
-        SHA-256, and (``deep``) that Parquet files read back through their schema.
+        hash, and (``deep``) that Parquet files read back through their schema.
         Files in table folders that no entry names are reported as orphans.
         """
         from grabdata.io import parquet  # local: keeps ``import grabdata.store`` light
@@ -253,8 +252,8 @@ class Store:
             if not p.is_file():
                 problems.append(f"{rel}: missing (recorded by stage {a.stage} for {a.unit})")
                 continue
-            if p.stat().st_size != a.size or sha256_file(p) != a.sha256:
-                problems.append(f"{rel}: content differs from the manifest (size or sha256); re-run the stage '{a.stage}'")
+            if p.stat().st_size != a.size or hash_file(p) != a.hash:
+                problems.append(f"{rel}: content differs from the manifest (size or hash); re-run the stage '{a.stage}'")
                 continue
             if deep and rel.endswith(".parquet"):
                 try:

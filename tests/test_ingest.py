@@ -218,3 +218,26 @@ def test_ray_executor_gives_the_same_manifest_as_the_local_one(tmp_path):
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert (tmp_path / "ray" / "manifest.json").read_bytes() == (tmp_path / "local" / "manifest.json").read_bytes()
+
+
+def test_analog_channels_and_renamed_labels_reach_their_tables(tmp_path):
+    rng = np.random.default_rng(3)
+    pts = rng.uniform(-500, 500, size=(60, 4, 3))
+    analog = rng.normal(size=(60 * 10, 2)).astype(np.float32)
+    path = tmp_path / "s1" / "mug_use_1.c3d"
+    path.parent.mkdir()
+    write_c3d(path, pts, ["s1:RTHM", "s1:RTHM", "", "mug:M01"], RATE, analog=analog, analog_labels=["Fx", "Fy"], analog_units=["N", "N"], analog_rate=RATE * 10)
+    report = ingest(tmp_path / "root", [path])
+    assert report.ran == ["s1_mug_use_1"]
+    root = tmp_path / "root"
+    a = pd.read_parquet(root / "analog")
+    assert len(a) == 600 * 2 and set(a["channel"]) == {"Fx", "Fy"} and set(a["unit"]) == {"N"}
+    fx = a[a["channel"] == "Fx"].sort_values("sample")["value"].to_numpy()
+    np.testing.assert_allclose(fx, analog[:, 0], rtol=1e-5, atol=1e-4)
+    np.testing.assert_allclose(a["time"].max(), 599 / (RATE * 10))
+    seq = pd.read_parquet(root / "sequences").iloc[0]
+    assert seq["analog_channels"] == 2 and seq["analog_rate"] == RATE * 10
+    assert len(seq["renamed_labels"]) == 2  # the duplicate RTHM and the empty label
+    assert report.notes["s1_mug_use_1"]
+    labels = load_markers(root, "s1_mug_use_1").labels
+    assert len(set(labels)) == 4 and labels[0] == "s1:RTHM"

@@ -11,13 +11,13 @@ from grabdata.pipeline.executors import LocalExecutor, make_executor
 from grabdata.pipeline.runner import load_config, run_stage
 from grabdata.pipeline.stage import STAGES, Stage, WorkUnit
 from grabdata.errors import InputError
-from grabdata.store import Artifact, Store, sha256_file
+from grabdata.store import Artifact, Store, hash_file
 
 
 def plan_upper(store, params):
     units = []
     for p in sorted(Path(params["src"]).glob("*.txt")):
-        units.append(WorkUnit(key=p.stem, inputs={"txt": sha256_file(p)}, payload={"path": str(p)}))
+        units.append(WorkUnit(key=p.stem, inputs={"txt": hash_file(p)}, payload={"path": str(p)}))
     return units
 
 
@@ -30,7 +30,7 @@ def run_upper(unit, staging, params):
     rel = f"upper/{unit.key}.txt"
     (staging / "upper").mkdir(parents=True, exist_ok=True)
     (staging / rel).write_text(text.upper() * params.get("repeat", 1))
-    return [Artifact(rel, "upper", "upper/1", sha256_file(staging / rel), (staging / rel).stat().st_size, "upper", unit.key)], []
+    return [Artifact(rel, "upper", "upper/1", hash_file(staging / rel), (staging / rel).stat().st_size, "upper", unit.key)], []
 
 
 UPPER = STAGES.setdefault("upper", Stage("upper", 1, plan_upper, run_upper))

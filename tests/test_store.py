@@ -9,14 +9,14 @@ import pytest
 
 from grabdata.errors import StoreError
 from grabdata.io.atomic import atomic_path
-from grabdata.store import Artifact, Store, sha256_file
+from grabdata.store import Artifact, Store, hash_file
 
 
 def stage_file(store, unit, rel, data=b"hello"):
     staged = store.staging(unit)
     (staged / rel).parent.mkdir(parents=True, exist_ok=True)
     (staged / rel).write_bytes(data)
-    art = Artifact(path=rel, table="blob", schema="blob/1", sha256=sha256_file(staged / rel), size=len(data), stage="test", unit=unit, inputs={"x": "1"})
+    art = Artifact(path=rel, table="blob", schema="blob/1", hash=hash_file(staged / rel), size=len(data), stage="test", unit=unit, inputs={"x": "1"})
     return staged, art
 
 
@@ -60,7 +60,7 @@ def test_paths_leaving_the_root_are_refused(tmp_path, bad):
     store = Store(tmp_path)
     with pytest.raises(StoreError, match="outside the dataset root"):
         store.path(bad)
-    doc = {"format": "grabdata.manifest/1", "artifacts": {bad: {"table": "t", "schema": "t/1", "sha256": "0", "size": 0, "stage": "s", "unit": "u"}}}
+    doc = {"format": "grabdata.manifest/1", "artifacts": {bad: {"table": "t", "schema": "t/1", "hash": "0", "size": 0, "stage": "s", "unit": "u"}}}
     (tmp_path / "manifest.json").write_text(json.dumps(doc))
     with pytest.raises(StoreError, match="outside the dataset root"):
         store.artifacts()

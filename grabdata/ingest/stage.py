@@ -10,6 +10,7 @@ Parameters (``[ingest]`` in a pipeline TOML, or the ``grabdata ingest`` flags):
 from __future__ import annotations
 
 from collections.abc import Mapping
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -23,7 +24,7 @@ from grabdata.io import parquet
 from grabdata.io.c3d import read_c3d
 from grabdata.io.mcap import write_markers_mcap
 from grabdata.pipeline.stage import Stage, WorkUnit, register
-from grabdata.store import Artifact, Store, sha256_file
+from grabdata.store import Artifact, Store, hash_file
 
 __all__ = ["INGEST", "find_c3d_files", "plan_ingest"]
 
@@ -60,7 +61,7 @@ def plan_ingest(store: Store, params: Mapping[str, Any]) -> list[WorkUnit]:
             raise InputError(f"{path} and {other} both name sequence {ident.sequence}; pass --subject or rename one")
         units[ident.sequence] = WorkUnit(
             key=ident.sequence,
-            inputs={"c3d": sha256_file(path)},
+            inputs={"c3d": hash_file(path)},
             payload={"path": str(path), "identity": ident},
         )
     return [units[k] for k in sorted(units)]
@@ -80,20 +81,29 @@ def run_ingest(unit: WorkUnit, staging: Path, params: Mapping[str, Any]) -> tupl
         parquet.write_table(table, staging / rel, s)
         outputs.append((rel, name, s.tag))
 
-    table_out("sequences", sequence_row(rec, ident, source=path.name, source_sha256=unit.inputs["c3d"]))
-    table_out("markers", markers_table(rec, seq))
-    analog = analog_table(rec, seq)
-    if analog is not None:
-        table_out("analog", analog)
-    if params.get("mcap", True):
-        rel = f"mcap/{seq}.mcap"
-        (staging / rel).parent.mkdir(parents=True, exist_ok=True)
-        times = np.arange(rec.n_frames, dtype=np.float64) / rec.rate
-        write_markers_mcap(staging / rel, times, rec.points, rec.labels, rec.residuals, sequence_metadata=_sequence_metadata(rec, ident))
-        outputs.append((rel, "markers", schema.load("markers").tag))
+    def write_tables() -> None:
+        table_out("sequences", sequence_row(rec, ident, source=path.name, source_hash=unit.inputs["c3d"]))
+        table_out("markers", markers_table(rec, seq))
+        analog = analog_table(rec, seq)
+        if analog is not None:
+            table_out("analog", analog)
+
+    # Parquet encoding releases the GIL: write the tables in a thread while this
+    # thread writes the MCAP, so the two overlap on a multi-core machine.
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        tables = pool.submit(write_tables)
+        try:
+            if params.get("mcap", True):
+                rel = f"mcap/{seq}.mcap"
+                (staging / rel).parent.mkdir(parents=True, exist_ok=True)
+                times = np.arange(rec.n_frames, dtype=np.float64) / rec.rate
+                write_markers_mcap(staging / rel, times, rec.points, rec.labels, rec.residuals, sequence_metadata=_sequence_metadata(rec, ident))
+                outputs.append((rel, "markers", schema.load("markers").tag))
+        finally:
+            tables.result()
 
     artifacts = [
-        Artifact(path=rel, table=table, schema=tag, sha256=sha256_file(staging / rel), size=(staging / rel).stat().st_size, stage="ingest", unit=seq)
+        Artifact(path=rel, table=table, schema=tag, hash=hash_file(staging / rel), size=(staging / rel).stat().st_size, stage="ingest", unit=seq)
         for rel, table, tag in outputs
     ]
     notes = [f"renamed label {a!r} → {b!r}" for a, b in rec.renamed] + list(rec.warnings)

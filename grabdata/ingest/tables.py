@@ -17,7 +17,8 @@ __all__ = ["markers_table", "sequence_row", "analog_table"]
 
 
 def _dictionary(indices: np.ndarray, values: list[str]) -> pa.DictionaryArray:
-    return pa.DictionaryArray.from_arrays(pa.array(indices, pa.int32()), pa.array(values, pa.string()))
+    """A dictionary array; the indices are built here in range, so Arrow's check is skipped."""
+    return pa.DictionaryArray.from_arrays(pa.array(indices, pa.int32()), pa.array(values, pa.string()), safe=False)
 
 
 def _uniques(labels: tuple[str, ...]) -> tuple[np.ndarray, list[str]]:
@@ -35,7 +36,7 @@ def markers_table(rec: C3DRecording, sequence: str) -> pa.Table:
     """
     T, M = rec.n_frames, rec.n_markers
     frame = np.repeat(np.arange(T, dtype=np.int32), M)
-    time = frame.astype(np.float64) / rec.rate
+    time = np.repeat(np.arange(T, dtype=np.float64) / rec.rate, M)
     model_idx, model_values = _uniques(rec.subjects)
     marker_idx, marker_values = _uniques(rec.markers)
     xyz = rec.points.reshape(T * M, 3)
@@ -55,7 +56,7 @@ def markers_table(rec: C3DRecording, sequence: str) -> pa.Table:
     )
 
 
-def sequence_row(rec: C3DRecording, ident: SequenceIdentity, *, source: str, source_sha256: str) -> pa.Table:
+def sequence_row(rec: C3DRecording, ident: SequenceIdentity, *, source: str, source_hash: str) -> pa.Table:
     """The one-row ``sequences`` table of a recording (partition keys excluded)."""
     man = rec.manufacturer or {}
     analog_channels = 0 if rec.analog is None else int(rec.analog.shape[1])
@@ -64,7 +65,7 @@ def sequence_row(rec: C3DRecording, ident: SequenceIdentity, *, source: str, sou
         "action": ident.action,
         "repetition": ident.repetition,
         "source": source,
-        "source_sha256": source_sha256,
+        "source_hash": source_hash,
         "n_frames": rec.n_frames,
         "n_markers": rec.n_markers,
         "rate": float(rec.rate),

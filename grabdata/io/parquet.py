@@ -22,16 +22,28 @@ from grabdata.io.atomic import atomic_path
 __all__ = ["write_table", "read_table", "read_schema_tag", "PARQUET_OPTIONS"]
 
 # One set of writer options for every file, so that the same table always gives the
-# same bytes: zstd (good ratio, fast decode), dictionary pages for dictionary columns,
-# statistics kept so that readers can skip row groups when filtering.
-PARQUET_OPTIONS = dict(compression="zstd", compression_level=3, row_group_size=1 << 20, write_statistics=True)
+# same bytes: zstd level 1 (most of level 3's ratio at a fraction of its cost on
+# float data), row groups of 1 Mi rows.
+PARQUET_OPTIONS = dict(compression="zstd", compression_level=1, row_group_size=1 << 20)
+
+
+def _column_options(schema: schemas.Schema) -> dict:
+    """Per-column writer options derived from the schema.
+
+    Dictionary pages only for ``dictionary<...>`` fields (trying them on float
+    columns costs more than it saves); min/max statistics for every column but
+    float32 measurements, whose ranges rarely let a reader skip a row group.
+    """
+    dictionary = [f.name for f in schema.fields if f.type.startswith("dictionary")]
+    stats = [f.name for f in schema.fields if f.type != "float32"]
+    return dict(use_dictionary=dictionary, write_statistics=stats)
 
 
 def write_table(table: pa.Table, path: str | os.PathLike[str], schema: schemas.Schema) -> None:
     """Validate ``table`` against ``schema`` (partition keys excluded) and write it atomically."""
     table = schema.validate(table, with_partition=False)
     with atomic_path(path) as tmp:
-        pq.write_table(table, tmp, **PARQUET_OPTIONS)
+        pq.write_table(table, tmp, **PARQUET_OPTIONS, **_column_options(schema))
 
 
 def read_schema_tag(path: str | os.PathLike[str]) -> tuple[str, str | None]:
