@@ -1,0 +1,6 @@
+"""Articulated models: rotations and skinning (``lbs``), the open hand (``hand``), GRAB part ids (``parts``)."""
+
+from .hand import HandModel, HandOutput
+from .parts import CONTACT_IDS
+
+__all__ = ["HandModel", "HandOutput", "CONTACT_IDS"]
