@@ -1,0 +1,97 @@
+"""Benchmark of C3D ingestion: the reader against py-c3d, ezc3d and numpy, and end-to-end ``grabdata ingest``.
+
+Examples::
+
+    python tools/bench/ingest.py --json
+    python tools/bench/ingest.py --json --frames 20000 --small-files 10
+
+Prints one JSON object. Per case (one 100-marker × 60,000-frame file; a folder of
+50 small files) it gives frames/s of grabdata's reader, of py-c3d's
+``read_frames``, of ezc3d and of a raw ``numpy.fromfile`` of the same bytes (the
+physical limit), with ratios (from ``ingest_read.py``), plus frames/s of the whole
+ingest stage on one core (C3D read, Parquet tables and MCAP written, hashed and
+committed to a fresh root) and its ratio to py-c3d's ``read_frames`` alone.
+Goals: reader ≥ 10× py-c3d and ≥ ¼ of raw; end-to-end ingest ≥ 3× py-c3d.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+
+import ingest_read  # noqa: E402
+
+from grabdata.pipeline.executors import LocalExecutor  # noqa: E402
+from grabdata.pipeline.runner import run_stage  # noqa: E402
+from grabdata.store import Store  # noqa: E402
+
+GOAL_INGEST_VS_PYC3D = 3.0
+
+
+def time_ingest(paths: list[Path], work: Path, repeats: int) -> float:
+    """Best wall time of ingesting ``paths`` into a fresh root, one worker, no progress bar."""
+    best = float("inf")
+    for i in range(repeats):
+        root = work / f"root{i}"
+        t0 = time.perf_counter()
+        report = run_stage("ingest", Store(root), {"sources": [str(p) for p in paths]}, executor=LocalExecutor(1), progress=False)
+        best = min(best, time.perf_counter() - t0)
+        assert len(report.ran) == len(paths), report.failed
+        shutil.rmtree(root)
+    return best
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--json", action="store_true", help="print one JSON object")
+    ap.add_argument("--frames", type=int, default=60_000)
+    ap.add_argument("--markers", type=int, default=100)
+    ap.add_argument("--small-files", type=int, default=50)
+    ap.add_argument("--small-frames", type=int, default=600)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--skip-ezc3d", action="store_true")
+    args = ap.parse_args(argv)
+
+    rng = np.random.default_rng(ingest_read.SEED)
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        # GRAB-style names so that ingest infers subject, object and intent
+        (tmp / "large" / "s1").mkdir(parents=True)
+        big = ingest_read.make_file(tmp / "large" / "s1" / "mug_pass_1.c3d", args.frames, args.markers, rng)
+        small_dir = tmp / "small" / "s1"
+        small_dir.mkdir(parents=True)
+        small = [ingest_read.make_file(small_dir / f"mug_lift_{i + 1}.c3d", args.small_frames, args.markers, rng) for i in range(args.small_files)]
+        cases = []
+        for name, paths, frames in [
+            (f"large_{args.markers}m_{args.frames}f", [big], args.frames),
+            (f"folder_{args.small_files}x_{args.markers}m_{args.small_frames}f", small, args.small_files * args.small_frames),
+        ]:
+            case = ingest_read.bench_case(name, paths, frames, args.repeats, args.skip_ezc3d)
+            seconds = time_ingest(paths, tmp / "work", args.repeats)
+            case["ingest_end_to_end_s"] = round(seconds, 5)
+            case["ingest_end_to_end_frames_per_s"] = round(frames / seconds, 1)
+            case["ingest_ratio_vs_pyc3d"] = round(case["ingest_end_to_end_frames_per_s"] / case["pyc3d_frames_per_s"], 2)
+            case["meets_goals"] = bool(case["meets_goals"] and case["ingest_ratio_vs_pyc3d"] >= GOAL_INGEST_VS_PYC3D)
+            cases.append(case)
+    result = {
+        "benchmark": "ingest",
+        "goals": {"reader_vs_pyc3d": ingest_read.GOAL_VS_PYC3D, "reader_vs_raw": ingest_read.GOAL_VS_RAW, "ingest_vs_pyc3d": GOAL_INGEST_VS_PYC3D},
+        "cores_used": 1,
+        "cases": cases,
+    }
+    print(json.dumps(result, indent=2) if args.json else result)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
