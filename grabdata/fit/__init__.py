@@ -1,0 +1,1 @@
+"""Fitting: rigid objects from their markers, and MoSh-style hand/body fits."""
