@@ -1,4 +1,5 @@
-"""Articulated models: rotations and skinning (``lbs``), the open hand (``hand``), GRAB part ids (``parts``)."""
+"""Articulated models: rotations and skinning (``lbs``), the open hand (``hand``), the open body (``body``),
+loaders for licensed MANO / SMPL-X files (``adapters``), GRAB part ids (``parts``)."""
 
 from .hand import HandModel, HandOutput
 from .parts import CONTACT_IDS
