@@ -5,6 +5,7 @@ from __future__ import annotations
 import io
 import json
 import time
+import zlib
 
 import numpy as np
 import pytest
@@ -60,9 +61,181 @@ def _reference_cloud(t_s, frame_points, frame_residuals):
     )
 
 
+class _ReferenceWriter(gm.McapSequenceWriter):
+    """Straightforward per-message reference for the vectorised marker writer.
+
+    Same file around the marker stream (header, channel, metadata, summary:
+    the shared code of McapSequenceWriter), but every marker message is built
+    one frame at a time with the official protobuf classes
+    (`_reference_cloud`) and every Message / Chunk / MessageIndex record with
+    ``mcap.records``, chunks closed after the message that brings them to
+    ``>= chunk_size`` bytes (the rule of the original streaming writer).
+    """
+
+    def write_markers(self, times, points, labels, residuals=None, *, topic=gm.MARKERS_TOPIC):
+        import zstandard
+        import lz4.frame
+        from mcap.data_stream import RecordBuilder
+        from mcap.records import Chunk, ChunkIndex, Message, MessageIndex
+
+        compress = {
+            "zstd": zstandard.ZstdCompressor(level=gm.ZSTD_LEVEL).compress,
+            "lz4": lz4.frame.compress,
+            "": bytes,
+        }[self._compression]
+        points = np.asarray(points, np.float32)
+        T, M = points.shape[:2]
+        residuals = np.full((T, M), np.nan, np.float32) if residuals is None else np.asarray(residuals, np.float32)
+        labels = [str(s) for s in labels]
+        channel_id = self._channel(topic, PointCloud, {gm.SCHEMA_KEY: gm.MARKERS_SCHEMA})
+        self.add_metadata(
+            gm.MARKERS_METADATA_NAME,
+            {gm.SCHEMA_KEY: gm.MARKERS_SCHEMA, "topic": topic, gm.LABELS_KEY: json.dumps(labels, ensure_ascii=False)},
+        )
+
+        def record(r):
+            b = RecordBuilder()
+            r.write(b)
+            return b.end()
+
+        def flush(raw, index):
+            ts = [t for t, _ in index]
+            chunk = Chunk(
+                message_start_time=min(ts), message_end_time=max(ts), uncompressed_size=len(raw),
+                uncompressed_crc=zlib.crc32(raw), compression=self._compression, data=compress(raw),
+            )
+            chunk_offset = self._file.tell()
+            chunk_bytes = record(chunk)
+            self._write(chunk_bytes)
+            index_offset = self._file.tell()
+            index_bytes = record(MessageIndex(channel_id=channel_id, records=index))
+            self._write(index_bytes)
+            self._chunk_indexes.append(
+                ChunkIndex(
+                    message_start_time=chunk.message_start_time, message_end_time=chunk.message_end_time,
+                    chunk_start_offset=chunk_offset, chunk_length=len(chunk_bytes),
+                    message_index_offsets={channel_id: index_offset}, message_index_length=len(index_bytes),
+                    compression=self._compression, compressed_size=len(chunk.data), uncompressed_size=len(raw),
+                )
+            )
+            self._chunk_count += 1
+
+        raw, index = b"", []
+        for i in range(T):
+            ns = int(np.rint(float(times[i]) * 1e9))
+            payload = _reference_cloud(times[i], points[i], residuals[i]).SerializeToString()
+            index.append((ns, len(raw)))
+            raw += record(Message(channel_id=channel_id, sequence=i, log_time=ns, publish_time=ns, data=payload))
+            if len(raw) >= self._chunk_size:
+                flush(raw, index)
+                raw, index = b"", []
+        if index:
+            flush(raw, index)
+        self._count_messages(channel_id, np.rint(np.asarray(times, np.float64) * 1e9).astype(np.int64))
+
+
+def _write_file(path, writer_class, times, points, labels, residuals, **kwargs):
+    with writer_class(path, **kwargs) as w:
+        w.add_metadata("grabdata.sequence", {"grabdata.schema": "sequence/1", "n": 3})
+        w.write_markers(times, points, labels, residuals)
+    return path.read_bytes()
+
+
+def _edge_sequence():
+    """Timestamps at 0, whole seconds, nanos only and far in the future; frames
+    with every / no / one marker visible; more markers than one varint byte of
+    data length (and, with M=900, three bytes)."""
+    times = np.array([0.0, 1e-9, 0.5, 1.0, 2.0, 127.999, 128.0, 1.7e9, 9.2e9])
+    T = len(times)
+    rng = np.random.default_rng(7)
+    out = []
+    for M in (1, 7, 900):
+        points = rng.normal(size=(T, M, 3)).astype(np.float32)
+        points[rng.random((T, M)) < 0.3] = np.nan
+        points[1] = np.nan  # nothing visible
+        points[2] = rng.normal(size=(M, 3))  # everything visible
+        points[3, :, 1] = np.inf  # infinite is not visible either
+        points[4] = np.nan
+        points[4, M - 1] = 0.25  # only the last marker
+        residuals = rng.uniform(0, 1e-3, (T, M)).astype(np.float32)
+        out.append((times, points, [f"m{i}" for i in range(M)], residuals))
+    return out
+
+
+@pytest.mark.parametrize("compression", ["zstd", "lz4", ""])
+@pytest.mark.parametrize("chunk_size", [gm.CHUNK_SIZE, 3000, 1, 0])
+def test_vectorised_writer_byte_identical_to_per_message_reference(tmp_path, compression, chunk_size):
+    cases = [_sequence(T=120, M=11, seed=5), _sequence(T=3, M=0), *_edge_sequence()]
+    for k, (times, points, labels, residuals) in enumerate(cases):
+        for res in (residuals, None):
+            kw = {"compression": compression, "chunk_size": chunk_size}
+            got = _write_file(tmp_path / f"v{k}.mcap", gm.McapSequenceWriter, times, points, labels, res, **kw)
+            ref = _write_file(tmp_path / f"r{k}.mcap", _ReferenceWriter, times, points, labels, res, **kw)
+            assert got == ref, (k, res is None)
+
+
+def test_strided_points_same_bytes(tmp_path):
+    """The C3D reader hands over an (T, M, 4) array's [..., :3] view (read
+    without a copy); Fortran order and big-endian floats are copied first."""
+    times, points, labels, residuals = _sequence(T=80, M=9, seed=11)
+    expected = _write_file(tmp_path / "c.mcap", gm.McapSequenceWriter, times, points, labels, residuals)
+    padded = np.concatenate([points, np.ones((80, 9, 1), np.float32)], axis=2)
+    variants = [padded[..., :3], np.asfortranarray(points), points.astype(">f4"), points[::-1][::-1]]
+    for k, variant in enumerate(variants):
+        assert _write_file(tmp_path / f"v{k}.mcap", gm.McapSequenceWriter, times, variant, labels, residuals) == expected, k
+    view = gm._xyz_items(padded[..., :3])
+    assert np.shares_memory(view, padded) and view.shape == (80 * 9,)
+
+
+def test_empty_marker_stream_matches_reference(tmp_path):
+    args = (np.zeros(0), np.zeros((0, 4, 3), np.float32), list("abcd"), None)
+    got = _write_file(tmp_path / "v.mcap", gm.McapSequenceWriter, *args)
+    assert got == _write_file(tmp_path / "r.mcap", _ReferenceWriter, *args)
+    assert gm.read_markers_mcap(tmp_path / "v.mcap")[2].shape == (0, 4, 3)
+
+
+@pytest.mark.parametrize("compression", ["zstd", "lz4", ""])
+def test_bytes_do_not_depend_on_thread_count(tmp_path, compression):
+    times, points, labels, residuals = _sequence(T=2000, M=30, seed=2)
+    blobs = {}
+    for threads in (1, 2, 3):
+        path = tmp_path / f"t{threads}.mcap"
+        with gm.McapSequenceWriter(path, compression=compression, chunk_size=20_000, threads=threads) as w:
+            w.write_markers(times, points, labels, residuals)
+            w.write_frame_transforms("/tf", times, "world", "mug", np.zeros((len(times), 3)), np.tile([0, 0, 0, 1.0], (len(times), 1)))
+        blobs[threads] = path.read_bytes()
+    assert blobs[1] == blobs[2] == blobs[3]
+    with open(tmp_path / "t2.mcap", "rb") as f:
+        assert make_reader(f).get_summary().statistics.chunk_count > 20
+    np.testing.assert_array_equal(gm.read_markers_mcap(tmp_path / "t2.mcap")[2], points)
+
+
+def test_chunk_bounds_match_streaming_rule():
+    rng = np.random.default_rng(4)
+    for chunk_size in (0, 1, 50, 333, 10**6):
+        sizes = rng.integers(1, 120, size=rng.integers(0, 200))
+        expected, start, size = [], 0, 0
+        for i, n in enumerate(sizes.tolist()):
+            size += n
+            if size >= chunk_size:
+                expected.append((start, i + 1))
+                start, size = i + 1, 0
+        if start < len(sizes):
+            expected.append((start, len(sizes)))
+        assert gm._chunk_bounds(sizes, chunk_size) == expected
+
+
+def test_bad_thread_count(tmp_path):
+    with pytest.raises(ValueError, match="threads must be >= 1"):
+        gm.McapSequenceWriter(tmp_path / "s.mcap", threads=0)
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_varints_match_reference():
-    values = np.array([0, 1, 127, 128, 300, 16383, 16384, 2**31 - 1, 999_999_999, 2**62])
+    values = np.array([0, 1, 127, 128, 300, 16383, 16384, 2**31 - 1, 999_999_999, 2**62, 2**64 - 1], dtype=np.uint64)
     assert gm._varints(values) == [gm._varint(int(v)) for v in values]
+    digits, lengths = gm._varint_matrix(values)
+    assert digits.shape == (len(values), gm.VARINT_MAX_BYTES) and lengths.tolist() == [len(gm._varint(int(v))) for v in values]
     # protobuf's own varint encoder as the reference
     from google.protobuf.internal.encoder import _VarintBytes
 
@@ -286,7 +459,8 @@ def test_missing_topic_names_file(tmp_path):
 
 
 def test_speed_100_markers_60k_frames(tmp_path):
-    """Budget from the brief: well under 1-2 s on one slow core (measured ~0.7 s)."""
+    """Budget from the brief: well under 1-2 s on one slow core (measured ~0.55 s
+    with threads=1 on a shared 2-vCPU VM; tools/bench/mcap.py times it properly)."""
     T, M = 60_000, 100
     rng = np.random.default_rng(0)
     times = np.arange(T) / 120.0

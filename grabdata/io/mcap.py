@@ -30,8 +30,12 @@ Speed: messages are hand-encoded in the protobuf wire format (the constant part
 of each message is encoded once with the official classes, in the same field
 order that ``SerializeToString`` uses, so the bytes are identical), and chunks
 are assembled directly rather than through ``mcap.writer.Writer.add_message``.
-The records around the chunks (header, schema, channel, metadata, summary,
-footer) are written with ``mcap.records``.
+Marker chunks are built with numpy for all frames of a chunk at once (see
+"vectorised marker records" below). Chunks are compressed on a small thread
+pool (zstd, lz4 and zlib.crc32 release the GIL), each independently with the
+same settings and written in order, so the bytes do not depend on the thread
+count. The records around the chunks (header, schema, channel, metadata,
+summary, footer) are written with ``mcap.records``.
 """
 
 from __future__ import annotations
@@ -39,9 +43,12 @@ from __future__ import annotations
 import json
 import os
 import struct
+import threading
 import zlib
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
@@ -56,7 +63,6 @@ from mcap.data_stream import RecordBuilder
 from mcap.opcode import Opcode
 from mcap.records import (
     Channel,
-    Chunk,
     ChunkIndex,
     DataEnd,
     Footer,
@@ -103,22 +109,43 @@ POINT_STRIDE = 20
 # little better; 4 MiB keeps seeking in Foxglove responsive.
 CHUNK_SIZE = 4 * 1024 * 1024
 # Chunk compression: "zstd" (level ZSTD_LEVEL) or "lz4" or "" (none).
-# Measured on 100 markers x 60k frames (1 mm noise, 5 % occluded), 2-core VM,
-# whole write: none 0.48 s / 123 MB, lz4 0.57 s / 116 MB, zstd-1 0.67 s / 99 MB,
-# zstd-3 1.0 s / 89 MB. zstd level 1 is the best size for well under a second.
+# Measured on 100 markers x 60k frames (1 mm noise, 5 % occluded), one core of
+# a 2-vCPU VM, whole write incl. fsync: none 0.31 s / 123 MB, lz4 0.43 s /
+# 117 MB, zstd-1 0.55 s / 99 MB (~0.25 s of it zstd itself); zstd-3 is about
+# 0.35 s slower for 89 MB. zstd level 1 is the best size for well under a second;
+# with free cores the chunks compress in parallel (`threads`).
 DEFAULT_COMPRESSION = "zstd"
 ZSTD_LEVEL = 1
 # Largest marker count the uint16 marker field can index.
 MAX_MARKERS = 65535
 
+# Most threads that compress chunks at once (see McapSequenceWriter `threads`).
+MAX_THREADS = 4
+# Longest protobuf varint (a uint64).
+VARINT_MAX_BYTES = 10
+
 _NS_PER_S = 1_000_000_000
+# Every MCAP record starts with opcode u8 + record length u64 (bytes after it).
+_RECORD_START = 9
 # Message record prefix: opcode u8, record length u64, channel u16,
 # sequence u32, log_time u64, publish_time u64.
 _MESSAGE_HEADER = struct.Struct("<BQHIQQ")
-_MESSAGE_FIXED = _MESSAGE_HEADER.size - 9  # record body bytes before the payload
+_MESSAGE_DTYPE = np.dtype(
+    [("opcode", "u1"), ("length", "<u8"), ("channel", "<u2"), ("sequence", "<u4"), ("log_time", "<u8"), ("publish_time", "<u8")]
+)
+assert _MESSAGE_DTYPE.itemsize == _MESSAGE_HEADER.size == 31
+_MESSAGE_FIXED = _MESSAGE_HEADER.size - _RECORD_START  # record body bytes before the payload
+# Chunk record up to its compression name: opcode u8, record length u64,
+# message_start_time u64, message_end_time u64, uncompressed_size u64,
+# uncompressed_crc u32; then compression (u32 length + UTF-8), records
+# (u64 length + bytes).
+_CHUNK_HEAD = struct.Struct("<BQQQQI")
+# MessageIndex record up to its entries: opcode u8, record length u64,
+# channel u16, entries byte length u32; then (log_time u64, offset u64) pairs.
+_MESSAGE_INDEX_HEAD = struct.Struct("<BQHI")
 
 # PointCloud point fields: (name, byte offset, PackedElementField type);
-# write_markers fills the (N, 5) 4-byte words in this order.
+# write_markers fills _POINT_DTYPE records in this layout.
 _POINT_FIELDS = [
     ("x", 0, PackedElementField.FLOAT32),
     ("y", 4, PackedElementField.FLOAT32),
@@ -126,6 +153,11 @@ _POINT_FIELDS = [
     ("residual", 12, PackedElementField.FLOAT32),
     ("marker", 16, PackedElementField.UINT16),
 ]
+# One point as write_markers builds it: x, y, z moved as one opaque 12-byte
+# item, the marker index written as a little-endian u32 (= u16 + 2 zero bytes).
+_POINT_DTYPE = np.dtype(
+    {"names": ["xyz", "residual", "marker"], "formats": ["V12", "<f4", "<u4"], "offsets": [0, 12, 16], "itemsize": POINT_STRIDE}
+)
 
 
 # =============================================================================
@@ -146,15 +178,33 @@ def _varint(value: int) -> bytes:
             return bytes(out)
 
 
+def _varint_matrix(values: Any) -> tuple[np.ndarray, np.ndarray]:
+    """(N,) non-negative ints < 2**64 → protobuf varints, vectorised.
+
+    Returns ``(digits, lengths)``: digits (N, VARINT_MAX_BYTES) uint8, row i
+    holding the varint of ``values[i]`` left-aligned and zero padded;
+    lengths (N,) int64, its byte count (1..10).
+    """
+    rest = np.asarray(values, dtype=np.uint64).reshape(-1).copy()
+    digits = np.zeros((rest.shape[0], VARINT_MAX_BYTES), dtype=np.uint8)
+    lengths = np.ones(rest.shape[0], dtype=np.int64)
+    for j in range(VARINT_MAX_BYTES):  # one 7-bit group per pass, while any is left
+        digits[:, j] = rest & np.uint64(0x7F)
+        rest >>= np.uint64(7)
+        more = rest != 0
+        if not more.any():
+            break
+        digits[:, j] |= more.view(np.uint8) << 7  # continuation bit
+        lengths += more
+    return digits, lengths
+
+
 def _varints(values: np.ndarray) -> list[bytes]:
-    """(N,) non-negative ints < 2**63 → N protobuf varints (vectorised)."""
-    v = np.asarray(values, dtype=np.uint64)
-    groups = ((v[:, None] >> (7 * np.arange(10, dtype=np.uint64))) & np.uint64(0x7F)).astype(np.uint8)  # (N, 10)
-    high = v[:, None] >> (7 * np.arange(10, dtype=np.uint64))  # (N, 10) value left at each group
-    n = np.maximum((high > 0).sum(axis=1), 1)  # (N,) bytes per varint
-    groups[np.arange(10) < (n[:, None] - 1)] |= 0x80  # continuation bits
-    flat = groups.tobytes()
-    return [flat[10 * i : 10 * i + k] for i, k in enumerate(n.tolist())]
+    """(N,) non-negative ints < 2**64 → N protobuf varints."""
+    digits, lengths = _varint_matrix(values)
+    flat = digits.tobytes()
+    w = VARINT_MAX_BYTES
+    return [flat[w * i : w * i + k] for i, k in enumerate(lengths.tolist())]
 
 
 def _tag(message_class: Any, field: str, wire_type: int) -> bytes:
@@ -198,6 +248,222 @@ def _point_cloud_constant() -> bytes:
 
 
 _PC_CONSTANT = _point_cloud_constant()
+
+
+# =============================================================================
+# vectorised marker records
+# =============================================================================
+#
+# One marker frame is one MCAP Message record; all of them are built with
+# numpy, a whole chunk at a time (no Python loop over frames). Byte layout of
+# the record of frame i (k_i visible points, D_i = k_i * POINT_STRIDE):
+#
+#   offset  bytes        field
+#   0       1            opcode 0x05 (Message)
+#   1       8            record length = 22 + payload length        (u64 LE)
+#   9       2            channel id                                  (u16 LE)
+#   11      4            sequence = i                                (u32 LE)
+#   15      8            log_time = ns[i]                            (u64 LE)
+#   23      8            publish_time = ns[i]                        (u64 LE)
+#   31      payload = PointCloud protobuf, in SerializeToString's order:
+#           1            key of field 1 `timestamp` (0x0a)
+#           1            its length S_i (<= 12)
+#           0 or 1+s     0x08 + varint(seconds)        (omitted if 0)
+#           0 or 1+n     0x10 + varint(nanos)          (omitted if 0)
+#           C            _PC_CONSTANT: fields 2-5 (frame_id, pose, stride, fields)
+#           0 or 1+d     key of field 6 `data` (0x32) + varint(D_i)  (omitted if D_i = 0)
+#           D_i          the visible points, POINT_STRIDE bytes each
+#
+# Everything before the points is the record's "prefix"; prefixes are built
+# for all frames at once into rows of a (T, _PREFIX_WIDTH) matrix, then each
+# chunk's bytes are assembled by copying prefixes and point blocks into one
+# buffer at cumulative offsets, one numpy call per distinct prefix length and
+# per distinct visible-point count.
+
+_TS_FIELD_WIDTH = 1 + VARINT_MAX_BYTES  # key + varint, as written (zero padded)
+assert len(_PC_CONSTANT) >= _TS_FIELD_WIDTH  # it covers the padding of the timestamp fields
+_PREFIX_WIDTH = (
+    _MESSAGE_HEADER.size + len(_PC_TIMESTAMP) + 1 + 2 * _TS_FIELD_WIDTH + len(_PC_CONSTANT) + len(_PC_DATA) + VARINT_MAX_BYTES
+)
+
+
+def _windows(buf: np.ndarray, width: int) -> np.ndarray:
+    """(B,) contiguous uint8 → (B - width + 1, width) view, row o = ``buf[o : o + width]``.
+
+    Like ``sliding_window_view(buf, width, writeable=True)``, without its
+    per-call overhead (it is called a few hundred times per stream).
+    """
+    return np.ndarray((buf.size - width + 1, width), dtype=np.uint8, buffer=buf, strides=(1, 1))
+
+
+def _put_rows(buf: np.ndarray, offsets: np.ndarray, rows: np.ndarray) -> None:
+    """``buf[offsets[i] : offsets[i] + L] = rows[i]`` for all i in one call.
+
+    buf (B,) contiguous uint8; offsets (n,) int; rows (n, L) or (L,) uint8
+    (broadcast). The target ranges must not overlap one another.
+    """
+    width = rows.shape[-1]
+    if width and len(offsets):
+        _windows(buf, width)[offsets] = rows
+
+
+def _get_rows(buf: np.ndarray, offsets: np.ndarray, width: int) -> np.ndarray:
+    """(B,) contiguous uint8, (n,) offsets → (n, width) uint8 copy of ``buf[o : o + width]``."""
+    return _windows(buf, width)[offsets]
+
+
+def _equal_groups(keys: np.ndarray):
+    """Yield ``(rows, key)``: the indices of `keys` (n,) int holding each distinct value."""
+    order = np.argsort(keys, kind="stable")
+    for rows in np.split(order, np.flatnonzero(np.diff(keys[order])) + 1):
+        if rows.size:
+            yield rows, int(keys[rows[0]])
+
+
+def _keyed(key: bytes, digits: np.ndarray) -> np.ndarray:
+    """One-byte field key + (n, 10) varint digits → (n, 11) uint8 rows."""
+    out = np.empty((digits.shape[0], len(key) + digits.shape[1]), dtype=np.uint8)
+    out[:, : len(key)] = np.frombuffer(key, dtype=np.uint8)
+    out[:, len(key) :] = digits
+    return out
+
+
+def _point_cloud_prefixes(channel_id: int, ns: np.ndarray, data_sizes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The prefix (every byte but the points) of each frame's Message record.
+
+    channel_id : MCAP channel; ns : (T,) int64 log/publish time (sequence is
+    the frame index); data_sizes : (T,) int64 bytes of PointCloud.data.
+
+    Returns prefixes (T, _PREFIX_WIDTH) uint8, row i holding frame i's prefix
+    left-aligned (the rest of the row is scratch), and prefix_lengths (T,) int64.
+    """
+    T = ns.shape[0]
+    seconds, nanos = np.divmod(ns, _NS_PER_S)
+    sec_digits, sec_len = _varint_matrix(seconds)
+    nano_digits, nano_len = _varint_matrix(nanos)
+    size_digits, size_len = _varint_matrix(data_sizes)
+    has_sec, has_nanos, has_data = seconds != 0, nanos != 0, data_sizes != 0
+    sec_field = np.where(has_sec, len(_TS_SECONDS) + sec_len, 0)
+    nanos_field = np.where(has_nanos, len(_TS_NANOS) + nano_len, 0)
+    stamp_body = sec_field + nanos_field  # (T,) <= 12: its length is one byte
+    data_key = np.where(has_data, len(_PC_DATA) + size_len, 0)
+    payload = len(_PC_TIMESTAMP) + 1 + stamp_body + len(_PC_CONSTANT) + data_key + data_sizes
+
+    header = np.empty(T, dtype=_MESSAGE_DTYPE)
+    header["opcode"] = Opcode.MESSAGE
+    header["length"] = _MESSAGE_FIXED + payload
+    header["channel"] = channel_id
+    header["sequence"] = np.arange(T)
+    header["log_time"] = ns
+    header["publish_time"] = ns
+
+    prefixes = np.zeros((T, _PREFIX_WIDTH), dtype=np.uint8)
+    flat = prefixes.reshape(-1)
+    row = np.arange(T, dtype=np.int64) * _PREFIX_WIDTH
+    col = _MESSAGE_HEADER.size
+    prefixes[:, :col] = header.view(np.uint8).reshape(T, col)
+    prefixes[:, col : col + len(_PC_TIMESTAMP)] = np.frombuffer(_PC_TIMESTAMP, np.uint8)
+    col += len(_PC_TIMESTAMP)
+    prefixes[:, col] = stamp_body
+    col += 1
+    # Variable-position fields, each written 11 bytes wide (key + 10 varint
+    # digits): the zero padding past a field's real end is overwritten by the
+    # field written next (nanos, then the constant, which is longer than 11).
+    start = row + col
+    _put_rows(flat, start[has_sec], _keyed(_TS_SECONDS, sec_digits[has_sec]))
+    start = start + sec_field
+    _put_rows(flat, start[has_nanos], _keyed(_TS_NANOS, nano_digits[has_nanos]))
+    start = start + nanos_field
+    _put_rows(flat, start, np.frombuffer(_PC_CONSTANT, np.uint8))
+    start = start + len(_PC_CONSTANT)
+    _put_rows(flat, start[has_data], _keyed(_PC_DATA, size_digits[has_data]))
+    prefix_lengths = start + data_key - row
+    return prefixes, prefix_lengths
+
+
+def _xyz_items(points: np.ndarray) -> np.ndarray:
+    """(T, M, 3) float32 → (T*M,) 12-byte void items, each one point's x, y, z.
+
+    A view, without copying, where each point's coordinates are adjacent and
+    the frames evenly spaced (C-contiguous input, or an (T, M, 4) array's
+    ``[..., :3]`` as the C3D reader returns); a contiguous copy otherwise.
+    """
+    T, M, _ = points.shape
+    s_frame, s_marker, s_coord = points.strides
+    item = np.dtype((np.void, 12))
+    if points.dtype == np.float32 and points.size and s_coord == 4 and s_marker >= 12 and s_frame == M * s_marker:
+        interface = {
+            "shape": (T * M,),
+            "typestr": item.str,
+            "strides": (s_marker,),
+            "data": (points.__array_interface__["data"][0], not points.flags.writeable),
+            "version": 3,
+        }
+        return np.asarray(_ArrayInterface(points, interface))
+    return np.ascontiguousarray(points).view(item).reshape(T * M)
+
+
+class _ArrayInterface:
+    """Exposes ``interface`` as ``__array_interface__`` and keeps `owner` (whose
+    memory it describes) alive as long as the numpy view made from it."""
+
+    def __init__(self, owner: np.ndarray, interface: dict) -> None:
+        self.owner = owner
+        self.__array_interface__ = interface
+
+
+def _point_records(xyz: np.ndarray, residuals: np.ndarray | None, markers: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """PointCloud.data bytes of the samples `idx`, in order.
+
+    xyz (S,) 12-byte void items (x, y, z float32); residuals (S,) float32 or
+    None (NaN); markers (S,) uint32 marker index of each sample; idx (n,) int
+    sample indices. Returns (n * POINT_STRIDE,) uint8 in the _POINT_DTYPE layout.
+    """
+    # Integer-array indexing, not .take: take copies a strided source (a
+    # strided xyz view, see _xyz_items) whole on every call.
+    points = np.empty(idx.size, dtype=_POINT_DTYPE)
+    points["xyz"] = xyz[idx]
+    points["residual"] = np.nan if residuals is None else residuals[idx]
+    points["marker"] = markers[idx]  # little-endian u32 = u16 + 2 zero bytes
+    return points.view(np.uint8)
+
+
+def _chunk_bounds(record_sizes: np.ndarray, chunk_size: int) -> list[tuple[int, int]]:
+    """(T,) record byte sizes → [(start, stop)] frame ranges of the chunks.
+
+    The same split as a streaming writer: a chunk is closed right after the
+    record that brings it to ``>= chunk_size`` bytes.
+    """
+    ends = np.cumsum(record_sizes)
+    bounds = []
+    start, base, T = 0, 0, len(record_sizes)
+    while start < T:
+        stop = int(np.searchsorted(ends, base + chunk_size, side="left")) + 1
+        stop = min(max(stop, start + 1), T)
+        bounds.append((start, stop))
+        start, base = stop, int(ends[stop - 1])
+    return bounds
+
+
+def _assemble_records(
+    prefixes: np.ndarray, prefix_lengths: np.ndarray, data: np.ndarray, data_offsets: np.ndarray, data_sizes: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Concatenate n records ``prefix_i + data[data_offsets[i] : + data_sizes[i]]``.
+
+    prefixes (n, W) uint8 with prefix_lengths (n,) int64 valid bytes each;
+    data (B,) uint8 point bytes; data_offsets, data_sizes (n,) int64.
+    Returns records (sum of sizes,) uint8 and the (n,) int64 offset of each
+    record in it.
+    """
+    sizes = prefix_lengths + data_sizes
+    offsets = np.cumsum(sizes) - sizes
+    records = np.empty(int(sizes.sum()), dtype=np.uint8)  # every byte is written below
+    for rows, length in _equal_groups(prefix_lengths):
+        _put_rows(records, offsets[rows], prefixes[rows, :length])
+    for rows, size in _equal_groups(data_sizes):
+        if size:
+            _put_rows(records, offsets[rows] + prefix_lengths[rows], _get_rows(data, data_offsets[rows], size))
+    return records, offsets
 
 
 def _file_descriptor_set(message_class: Any) -> bytes:
@@ -339,6 +605,10 @@ class McapSequenceWriter:
         "zstd" (default), "lz4" or "" for none.
     chunk_size : int
         Uncompressed bytes per chunk.
+    threads : int or None
+        Threads compressing chunks (and computing their CRCs) while the next
+        ones are built; None: ``min(MAX_THREADS, usable CPUs)``. The file's
+        bytes are the same for any value.
     """
 
     def __init__(
@@ -347,15 +617,20 @@ class McapSequenceWriter:
         *,
         compression: str = DEFAULT_COMPRESSION,
         chunk_size: int = CHUNK_SIZE,
+        threads: int | None = None,
     ) -> None:
         if compression not in ("zstd", "lz4", ""):
             raise ValueError(f"compression must be 'zstd', 'lz4' or '', got {compression!r}")
+        threads = _default_threads() if threads is None else int(threads)
+        if threads < 1:
+            raise ValueError(f"threads must be >= 1, got {threads}")
         self.path = Path(path)
         if not self.path.parent.is_dir():
             raise ValueError(f"{self.path}: folder {self.path.parent} does not exist; create it first")
         self._compress = _compressor(compression)
         self._compression = compression
         self._chunk_size = int(chunk_size)
+        self._threads = threads
         self._tmp = self.path.with_name(f".{self.path.name}.tmp")
         self._file = open(self._tmp, "wb")
         self._closed = False
@@ -469,20 +744,15 @@ class McapSequenceWriter:
         # only if every term is; cheaper than isfinite(P).all(axis=2)).
         visible = np.isfinite(P[..., 0] + P[..., 1] + P[..., 2])  # (T, M) bool
 
-        # Gather the visible points once, (N, 5) 4-byte words in the PointCloud
-        # point layout: x, y, z, residual, marker (little-endian u16 + 2 zero
-        # bytes). Rows are taken as opaque 12-byte records (fast numpy take).
-        idx = np.flatnonzero(visible)  # (N,) into T*M, frame-major
-        rec = np.empty((idx.size, POINT_STRIDE // 4), dtype=np.float32)
-        xyz = np.ascontiguousarray(P).view(np.dtype((np.void, 12))).reshape(T * M)
-        rec[:, :3] = xyz.take(idx).view(np.float32).reshape(-1, 3)
-        rec[:, 3] = np.nan if residuals is None else R.reshape(T * M).take(idx)
-        rec.view(np.uint32)[:, 4] = (idx % M).astype(np.uint32)
-        data = memoryview(rec).cast("B")
-        sizes = visible.sum(axis=1) * POINT_STRIDE  # (T,) bytes of data per frame
-        ends = np.cumsum(sizes).tolist()
-        stamps = _timestamp_fields(_PC_TIMESTAMP, ns)
-        data_lengths = _varints(sizes)
+        idx = np.flatnonzero(visible)  # (N,) visible points, into T*M, frame-major
+        counts = visible.sum(axis=1)  # (T,) visible points per frame
+        first = np.cumsum(counts) - counts  # (T,) index in idx of each frame's first point
+        data_sizes = counts * POINT_STRIDE  # (T,) bytes of PointCloud.data
+        # Point sources, flat over T*M: xyz as opaque 12-byte items (fast numpy
+        # gather), residuals, marker index of each sample.
+        xyz = _xyz_items(P)
+        res = None if residuals is None else R.reshape(T * M)
+        marker = np.tile(np.arange(M, dtype=np.uint32), T)
 
         channel_id = self._channel(
             topic, PointCloud, {SCHEMA_KEY: MARKERS_SCHEMA}
@@ -491,17 +761,21 @@ class McapSequenceWriter:
             MARKERS_METADATA_NAME,
             {SCHEMA_KEY: MARKERS_SCHEMA, "topic": topic, LABELS_KEY: json.dumps(labels, ensure_ascii=False)},
         )
+        prefixes, prefix_lengths = _point_cloud_prefixes(channel_id, ns, data_sizes)
+        bounds = _chunk_bounds(prefix_lengths + data_sizes, self._chunk_size)
 
-        def payloads():
-            start = 0
-            for stamp, length, end in zip(stamps, data_lengths, ends):
-                if end == start:  # nothing visible: proto3 omits an empty bytes field
-                    yield (stamp, _PC_CONSTANT)
-                else:
-                    yield (stamp, _PC_CONSTANT, _PC_DATA, length, data[start:end])
-                start = end
+        def chunks():
+            for a, b in bounds:  # one chunk's points are idx[first[a] : first[b]]
+                end = first[b] if b < T else idx.size
+                data = _point_records(xyz, res, marker, idx[first[a] : end])
+                data_offsets = (first[a:b] - first[a]) * POINT_STRIDE
+                records, offsets = _assemble_records(
+                    prefixes[a:b], prefix_lengths[a:b], data, data_offsets, data_sizes[a:b]
+                )
+                yield records, ns[a:b], offsets
 
-        self._write_messages(channel_id, ns, payloads())
+        self._write_chunks(channel_id, chunks(), len(bounds))
+        self._count_messages(channel_id, ns)
 
     def write_frame_transforms(
         self,
@@ -612,25 +886,39 @@ class McapSequenceWriter:
 
     def _write_messages(self, channel_id: int, ns: np.ndarray, payloads: Any) -> None:
         """Write messages (log_time = publish_time = ns[i], payload = b"".join of
-        the i-th tuple of parts) into chunks of about `chunk_size` bytes."""
-        pack = _MESSAGE_HEADER.pack
-        opcode = Opcode.MESSAGE
-        parts: list[Any] = []
-        index: list[tuple[int, int]] = []  # (log_time, offset in chunk)
-        size = 0
-        for seq, (t, pieces) in enumerate(zip(ns.tolist(), payloads)):
-            n = 0
-            for p in pieces:
-                n += len(p)
-            index.append((t, size))
-            parts.append(pack(opcode, _MESSAGE_FIXED + n, channel_id, seq, t, t))
-            parts.extend(pieces)
-            size += _MESSAGE_HEADER.size + n
-            if size >= self._chunk_size:
-                self._write_chunk(channel_id, parts, index)
-                parts, index, size = [], [], 0
-        if index:
-            self._write_chunk(channel_id, parts, index)
+        the i-th tuple of parts) into chunks of about `chunk_size` bytes.
+
+        The per-message path, for streams with few messages (frame transforms);
+        marker frames are built vectorised in :meth:`write_markers`.
+        """
+
+        def chunks():
+            pack = _MESSAGE_HEADER.pack
+            opcode = Opcode.MESSAGE
+            parts: list[Any] = []
+            times: list[int] = []
+            offsets: list[int] = []
+            size = 0
+            for seq, (t, pieces) in enumerate(zip(ns.tolist(), payloads)):
+                n = 0
+                for p in pieces:
+                    n += len(p)
+                times.append(t)
+                offsets.append(size)
+                parts.append(pack(opcode, _MESSAGE_FIXED + n, channel_id, seq, t, t))
+                parts.extend(pieces)
+                size += _MESSAGE_HEADER.size + n
+                if size >= self._chunk_size:
+                    yield b"".join(parts), np.array(times, np.uint64), np.array(offsets, np.uint64)
+                    parts, times, offsets, size = [], [], [], 0
+            if times:
+                yield b"".join(parts), np.array(times, np.uint64), np.array(offsets, np.uint64)
+
+        self._write_chunks(channel_id, chunks(), None)
+        self._count_messages(channel_id, ns)
+
+    def _count_messages(self, channel_id: int, ns: np.ndarray) -> None:
+        """Add a written stream's messages to the summary statistics."""
         if ns.size:
             lo, hi = int(ns.min()), int(ns.max())
             if self._time_range is not None:
@@ -638,37 +926,77 @@ class McapSequenceWriter:
             self._time_range = (lo, hi)
         self._message_counts[channel_id] += int(ns.size)
 
-    def _write_chunk(self, channel_id: int, parts: list[Any], index: list[tuple[int, int]]) -> None:
-        """One Chunk record + its MessageIndex record + a ChunkIndex entry."""
-        raw = b"".join(parts)
-        times = [t for t, _ in index]
-        compressed = self._compress(raw)
-        chunk = Chunk(
-            message_start_time=min(times),
-            message_end_time=max(times),
-            uncompressed_size=len(raw),
-            uncompressed_crc=zlib.crc32(raw),
-            compression=self._compression,
-            data=compressed,
-        )
+    def _write_chunks(self, channel_id: int, chunks: Iterable[tuple[Any, np.ndarray, np.ndarray]], count: int | None) -> None:
+        """Compress and write chunks, in order.
+
+        chunks : iterable of (records, log_times (n,), offsets (n,)): the
+            concatenated Message records of one chunk (bytes-like), each
+            message's log time and its byte offset in `records`.
+        count : number of chunks if known (no thread pool for 0 or 1).
+
+        With ``threads > 1``, up to `threads` chunks are compressed at once on
+        a pool while the next ones are built; results are written in order.
+        """
+        encode = self._encode_chunk
+        if self._threads == 1 or (count is not None and count <= 1):
+            for records, times, offsets in chunks:
+                self._write_chunk(channel_id, records, times, offsets, *encode(records))
+            return
+        with ThreadPoolExecutor(self._threads, thread_name_prefix="grabdata-mcap") as pool:
+            pending: deque = deque()
+            for records, times, offsets in chunks:
+                pending.append((records, times, offsets, pool.submit(encode, records)))
+                if len(pending) > self._threads:
+                    records, times, offsets, job = pending.popleft()
+                    self._write_chunk(channel_id, records, times, offsets, *job.result())
+            while pending:
+                records, times, offsets, job = pending.popleft()
+                self._write_chunk(channel_id, records, times, offsets, *job.result())
+
+    def _encode_chunk(self, records: Any) -> tuple[int, Any]:
+        """records (bytes-like) → (CRC-32 of records, compressed records); thread-safe."""
+        return zlib.crc32(records), self._compress(records)
+
+    def _write_chunk(
+        self, channel_id: int, records: Any, log_times: np.ndarray, offsets: np.ndarray, crc: int, compressed: Any
+    ) -> None:
+        """One Chunk record + its MessageIndex record + a ChunkIndex entry.
+
+        records : uncompressed Message records (bytes-like); log_times,
+        offsets : (n,) each message's log time and offset in `records`; crc,
+        compressed : from :meth:`_encode_chunk`.
+        """
+        uncompressed_size = memoryview(records).nbytes
+        compressed_size = memoryview(compressed).nbytes
+        start, end = int(log_times.min()), int(log_times.max())
+        name = self._compression.encode()
+        body = _CHUNK_HEAD.size - _RECORD_START + 4 + len(name) + 8 + compressed_size
         chunk_offset = self._file.tell()
-        chunk_length = self._write_record(chunk)
-        # MessageIndex: channel u16, records byte length u32, (log_time u64, offset u64)*
-        pairs = np.asarray(index, dtype="<u8").tobytes()
-        message_index = struct.pack("<BQHI", Opcode.MESSAGE_INDEX, 2 + 4 + len(pairs), channel_id, len(pairs)) + pairs
+        self._write(
+            _CHUNK_HEAD.pack(Opcode.CHUNK, body, start, end, uncompressed_size, crc)
+            + struct.pack("<I", len(name)) + name + struct.pack("<Q", compressed_size)
+        )
+        self._write(compressed)
+        # MessageIndex: channel u16, entries byte length u32, (log_time u64, offset u64)*
+        pairs = np.empty((len(offsets), 2), dtype="<u8")
+        pairs[:, 0] = log_times
+        pairs[:, 1] = offsets
+        message_index = _MESSAGE_INDEX_HEAD.pack(
+            Opcode.MESSAGE_INDEX, _MESSAGE_INDEX_HEAD.size - _RECORD_START + pairs.nbytes, channel_id, pairs.nbytes
+        ) + pairs.tobytes()
         index_offset = self._file.tell()
         self._write(message_index)
         self._chunk_indexes.append(
             ChunkIndex(
-                message_start_time=chunk.message_start_time,
-                message_end_time=chunk.message_end_time,
+                message_start_time=start,
+                message_end_time=end,
                 chunk_start_offset=chunk_offset,
-                chunk_length=chunk_length,
+                chunk_length=_RECORD_START + body,
                 message_index_offsets={channel_id: index_offset},
                 message_index_length=len(message_index),
                 compression=self._compression,
-                compressed_size=len(compressed),
-                uncompressed_size=len(raw),
+                compressed_size=compressed_size,
+                uncompressed_size=uncompressed_size,
             )
         )
         self._chunk_count += 1
@@ -718,16 +1046,36 @@ class McapSequenceWriter:
 
 
 def _compressor(name: str):
-    """bytes → compressed bytes for an MCAP chunk compression name."""
+    """bytes-like → compressed bytes-like for an MCAP chunk compression name.
+
+    Safe to call from several threads at once (zstd: one compressor per
+    thread, all with the same settings, so the bytes are the same)."""
     if name == "zstd":
         import zstandard
 
-        return zstandard.ZstdCompressor(level=ZSTD_LEVEL).compress
+        local = threading.local()
+
+        def compress(data: Any) -> bytes:
+            compressor = getattr(local, "compressor", None)
+            if compressor is None:
+                compressor = local.compressor = zstandard.ZstdCompressor(level=ZSTD_LEVEL)
+            return compressor.compress(data)
+
+        return compress
     if name == "lz4":
         import lz4.frame
 
         return lz4.frame.compress
-    return bytes
+    return lambda data: data
+
+
+def _default_threads() -> int:
+    """min(MAX_THREADS, CPUs this process may run on)."""
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        cpus = os.cpu_count() or 1
+    return max(1, min(MAX_THREADS, cpus))
 
 
 def _fsync_dir(folder: Path) -> None:
@@ -752,14 +1100,17 @@ def write_markers_mcap(
     residuals: Any = None,
     *,
     sequence_metadata: Mapping[str, Any] | None = None,
+    compression: str = DEFAULT_COMPRESSION,
+    threads: int | None = None,
 ) -> None:
     """Write a markers-only MCAP file in one call.
 
     times : (T,) float64 seconds; points : (T, M, 3) float32 metres, NaN where
     occluded; labels : (M,) str; residuals : (T, M) float32 metres or None;
-    sequence_metadata : flat dict of str → str/number for ``grabdata.sequence``.
+    sequence_metadata : flat dict of str → str/number for ``grabdata.sequence``;
+    compression, threads : as for :class:`McapSequenceWriter`.
     """
-    with McapSequenceWriter(path) as w:
+    with McapSequenceWriter(path, compression=compression, threads=threads) as w:
         w.add_metadata(SEQUENCE_METADATA_NAME, {SCHEMA_KEY: SEQUENCE_SCHEMA, **(sequence_metadata or {})})
         w.write_markers(times, points, labels, residuals)
 
