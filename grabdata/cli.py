@@ -10,6 +10,8 @@ Examples::
     grabdata validate data                          # re-check every artifact's schema and hash
     grabdata info data --json                       # sequences, frames, subjects, objects, intents
     grabdata view data s1_mug_pass_1                # → data/recordings/s1_mug_pass_1.rrd
+    grabdata capture --out session --subjects 2 --objects mug,apple --seed 0
+    grabdata fit data                               # object poses from their markers
 """
 
 from __future__ import annotations
@@ -183,15 +185,41 @@ def view(
     root: Annotated[Path, typer.Argument(help="Dataset root.")],
     sequence: Annotated[str, typer.Argument(help="Sequence id (see grabdata info).")],
     out_path: Annotated[Optional[Path], typer.Option("--out", help="Where to write the .rrd (default ROOT/recordings/SEQUENCE.rrd).")] = None,
+    truth: Annotated[Optional[Path], typer.Option("--truth", help="Ground-truth root of a synthetic capture (OUT/truth): its meshes are shown beside the markers.")] = None,
 ) -> None:
-    """Write a rerun recording of one sequence: markers on a frame timeline (open it with `rerun FILE`)."""
+    """Write a rerun recording of one sequence: markers, object and hand meshes on a frame timeline (open with `rerun FILE`)."""
     from grabdata.view import write_recording
 
     try:
-        path = write_recording(root, sequence, out=out_path)
+        path = write_recording(root, sequence, out=out_path, truth=truth)
     except GrabdataError as exc:
         raise _fail(exc) from None
     out.print(f"wrote {path}  (open with: rerun {path})", highlight=False)
+
+
+@app.command()
+def fit(
+    root: Annotated[Path, typer.Argument(help="Dataset root with ingested sequences.")],
+    executor: ExecutorOpt = "local",
+    address: AddressOpt = None,
+    workers: WorkersOpt = None,
+) -> None:
+    """Fit every sequence of ROOT: objects' rigid poses from their markers (object_pose)."""
+    from grabdata.pipeline.executors import make_executor
+    from grabdata.pipeline.runner import run_stage
+    from grabdata.store import Store
+
+    if not root.is_dir():
+        raise _fail(InputError(f"{root}: no such folder; ingest C3D files into it first (grabdata ingest FILES --root {root})"))
+    try:
+        ex = make_executor(executor, workers=workers, address=address)
+        try:
+            report = run_stage("fit_objects", Store(root), {}, executor=ex)
+        finally:
+            ex.close()
+    except GrabdataError as exc:
+        raise _fail(exc) from None
+    _print_report(report)
 
 
 @app.command()
@@ -208,6 +236,28 @@ def demo(
     except GrabdataError as exc:
         raise _fail(exc) from None
     out.print_json(json.dumps(summary))
+
+
+@app.command()
+def capture(
+    out_dir: Annotated[Path, typer.Option("--out", help="Session folder: OUT/<subject>/<object>_<intent>_<rep>.c3d and the truth root OUT/truth.")],
+    subjects: Annotated[int, typer.Option(help="Number of synthetic subjects (s1 … sN).")] = 2,
+    objects: Annotated[str, typer.Option(help="Comma-separated catalog objects.")] = "mug,apple,cubesmall,wineglass",
+    intents: Annotated[str, typer.Option(help="Comma-separated intents: use, pass, lift, offhand.")] = "use,pass,lift,offhand",
+    seconds: Annotated[float, typer.Option(help="Length of each sequence, seconds.")] = 4.0,
+    seed: Annotated[int, typer.Option(help="Session seed: the same seed writes the same bytes.")] = 0,
+    repetitions: Annotated[int, typer.Option(help="Sequences per subject × object × intent.")] = 1,
+) -> None:
+    """Write a synthetic capture session: Vicon-like C3D files (S.8 noise, occlusion) and their ground truth."""
+    from grabdata.capture import generate_session
+
+    try:
+        summary = generate_session(out_dir, subjects=subjects, objects=objects.split(","), intents=intents.split(","),
+                                   seconds=seconds, seed=seed, repetitions=repetitions, progress=True)
+    except GrabdataError as exc:
+        raise _fail(exc) from None
+    out.print(f"wrote {len(summary.files)} C3D files ({summary.frames} frames) to {summary.out}; "
+              f"ground truth in {summary.truth}  (next: grabdata ingest {summary.out} --root ROOT)", highlight=False)
 
 
 if __name__ == "__main__":  # pragma: no cover
