@@ -31,7 +31,7 @@ import socket
 import sys
 import time
 from collections.abc import Iterable, Iterator
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
 
 import blake3
@@ -80,9 +80,18 @@ class Artifact:
     grabdata_version: str = __version__
 
     def to_json(self) -> dict:
-        d = asdict(self)
-        d["inputs"] = dict(sorted(self.inputs.items()))
-        return d
+        return {
+            "path": self.path,
+            "table": self.table,
+            "schema": self.schema,
+            "hash": self.hash,
+            "size": self.size,
+            "stage": self.stage,
+            "unit": self.unit,
+            "inputs": dict(sorted(self.inputs.items())),
+            "config_hash": self.config_hash,
+            "grabdata_version": self.grabdata_version,
+        }
 
 
 def _safe_relpath(path: str, root: Path) -> str:
@@ -194,33 +203,43 @@ class Store:
         shutil.rmtree(self.root / STAGING, ignore_errors=True)
 
     def commit(self, staged: Path, artifacts: Iterable[Artifact], *, replace_unit: tuple[str, str] | None = None) -> None:
-        """Move ``artifacts`` from the ``staged`` folder into the root and record them (call under the lock).
+        """Move one unit's ``artifacts`` from ``staged`` into the root and record them (call under the lock).
 
         ``replace_unit = (stage, unit)`` first drops that unit's previous entries (and
         files that the new outputs do not overwrite), so a re-run unit never leaves
         stale artifacts behind.
         """
+        self.commit_many([(staged, list(artifacts), replace_unit)])
+
+    def commit_many(self, batch: Iterable[tuple[Path, list[Artifact], tuple[str, str] | None]]) -> None:
+        """Commit several units' staged artifacts with one manifest rewrite (see :meth:`commit`)."""
         current = self.artifacts()
-        new = {_safe_relpath(a.path, self.root): a for a in artifacts}
-        for rel in new:
-            if not (staged / rel).is_file():
-                raise StoreError(f"commit of {rel!r}: the staged file is missing from {staged}")
-        stale = []
-        if replace_unit is not None:
-            stage, unit = replace_unit
-            stale = [rel for rel, a in current.items() if a.stage == stage and a.unit == unit and rel not in new]
-            for rel in stale:
-                current.pop(rel)
-        for rel in new:
-            dest = self.root / rel
-            dest.parent.mkdir(parents=True, exist_ok=True)
-            os.replace(staged / rel, dest)
-        current.update(new)
+        stale: list[str] = []
+        done: list[Path] = []
+        for staged, artifacts, replace_unit in batch:
+            new = {_safe_relpath(a.path, self.root): a for a in artifacts}
+            for rel in new:
+                if not (staged / rel).is_file():
+                    raise StoreError(f"commit of {rel!r}: the staged file is missing from {staged}")
+            if replace_unit is not None:
+                stage, unit = replace_unit
+                gone = [rel for rel, a in current.items() if a.stage == stage and a.unit == unit and rel not in new]
+                for rel in gone:
+                    current.pop(rel)
+                stale.extend(gone)
+            for rel in new:
+                dest = self.root / rel
+                dest.parent.mkdir(parents=True, exist_ok=True)
+                os.replace(staged / rel, dest)
+            current.update(new)
+            done.append(staged)
         self._write_manifest(current)
         for rel in stale:
-            with contextlib.suppress(FileNotFoundError):
-                (self.root / rel).unlink()
-        shutil.rmtree(staged, ignore_errors=True)
+            if rel not in current:
+                with contextlib.suppress(FileNotFoundError):
+                    (self.root / rel).unlink()
+        for staged in done:
+            shutil.rmtree(staged, ignore_errors=True)
 
     def _write_manifest(self, artifacts: dict[str, Artifact]) -> None:
         doc = {

@@ -89,16 +89,16 @@ CRASHING = textwrap.dedent(
     from grabdata.store import Store
     from grabdata.pipeline.runner import run_stage
     from grabdata.pipeline.executors import LocalExecutor
-    real = Store.commit
+    real = Store.commit_many
     count = 0
-    def commit(self, *a, **k):
+    def commit_many(self, *a, **k):
         global count
         real(self, *a, **k)
         count += 1
         if count == 2:
             os._exit(9)          # killed halfway: no cleanup, no finally blocks
-    Store.commit = commit
-    run_stage(tp.UPPER, Store({root!r}), {{"src": {src!r}}}, executor=LocalExecutor(1), progress=False)
+    Store.commit_many = commit_many
+    run_stage(tp.UPPER, Store({root!r}), {{"src": {src!r}}}, executor=LocalExecutor(1), progress=False, commit_every=0)
     """
 )
 

@@ -5,6 +5,9 @@ Parameters (``[ingest]`` in a pipeline TOML, or the ``grabdata ingest`` flags):
 ``sources``  files or folders (searched recursively for ``*.c3d``)
 ``subject``, ``object``, ``intent``  override what the file names say
 ``mcap``     write one MCAP per sequence (default true)
+``mcap_compression``  chunk compression of the MCAP: "lz4" (default: fastest to
+             write and read, Foxglove reads it), "zstd" (~10 % smaller on mocap
+             noise) or "" (none)
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ from grabdata.store import Artifact, Store, hash_file
 __all__ = ["INGEST", "find_c3d_files", "plan_ingest"]
 
 C3D_SUFFIXES = (".c3d",)
+MCAP_COMPRESSION = "lz4"  # see the module docstring
 
 
 def find_c3d_files(sources: list[str | Path]) -> list[Path]:
@@ -97,7 +101,10 @@ def run_ingest(unit: WorkUnit, staging: Path, params: Mapping[str, Any]) -> tupl
                 rel = f"mcap/{seq}.mcap"
                 (staging / rel).parent.mkdir(parents=True, exist_ok=True)
                 times = np.arange(rec.n_frames, dtype=np.float64) / rec.rate
-                write_markers_mcap(staging / rel, times, rec.points, rec.labels, rec.residuals, sequence_metadata=_sequence_metadata(rec, ident))
+                write_markers_mcap(
+                    staging / rel, times, rec.points, rec.labels, rec.residuals,
+                    sequence_metadata=_sequence_metadata(rec, ident), compression=params.get("mcap_compression", MCAP_COMPRESSION),
+                )
                 outputs.append((rel, "markers", schema.load("markers").tag))
         finally:
             tables.result()

@@ -8,6 +8,7 @@ ends with the same manifest as an uninterrupted run.
 
 from __future__ import annotations
 
+import time
 import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
@@ -21,6 +22,8 @@ from grabdata.errors import InputError
 from grabdata.pipeline.executors import Executor, LocalExecutor
 from grabdata.pipeline.stage import Stage, WorkUnit, get_stage, run_unit
 from grabdata.store import Store, hash_config
+
+COMMIT_EVERY = 1.0  # s between manifest rewrites while units finish
 
 __all__ = ["StageReport", "load_config", "run_pipeline", "run_stage", "stage_config_hash"]
 
@@ -65,8 +68,14 @@ def run_stage(
     executor: Executor | None = None,
     progress: bool = True,
     units: list[WorkUnit] | None = None,
+    commit_every: float = COMMIT_EVERY,
 ) -> StageReport:
-    """Run one stage over ``store`` (holding its lock throughout) and report what happened."""
+    """Run one stage over ``store`` (holding its lock throughout) and report what happened.
+
+    Finished units are committed in batches, at most every ``commit_every`` seconds
+    (one manifest rewrite per batch); a crash loses at most that much finished work,
+    which the next run redoes with the same bytes.
+    """
     stage = get_stage(stage) if isinstance(stage, str) else stage
     executor = executor or LocalExecutor()
     report = StageReport(stage.name)
@@ -95,6 +104,8 @@ def run_stage(
                 transient=False,
             ) as bar:
                 task = bar.add_task(stage.name, total=len(todo), last="")
+                pending: list = []
+                last_commit = time.monotonic()
                 for result in executor.map_unordered(run_unit, args):
                     if result.error is not None:
                         report.failed[result.key] = result.error
@@ -104,11 +115,16 @@ def run_stage(
                             replace(a, inputs=dict(unit.inputs), config_hash=config_hash, grabdata_version=__version__)
                             for a in result.artifacts
                         ]
-                        store.commit(Path(result.staged), artifacts, replace_unit=(stage.name, unit.key))
+                        pending.append((Path(result.staged), artifacts, (stage.name, unit.key)))
                         report.ran.append(result.key)
+                    if pending and time.monotonic() - last_commit >= commit_every:
+                        store.commit_many(pending)
+                        pending, last_commit = [], time.monotonic()
                     if result.notes:
                         report.notes[result.key] = list(result.notes)
                     bar.update(task, advance=1, last=result.key)
+                if pending:
+                    store.commit_many(pending)
         finally:
             store.clear_staging()
     return report
