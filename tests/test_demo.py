@@ -22,3 +22,20 @@ def test_demo_runs_capture_ingest_fit_validate_and_recordings(tmp_path, monkeypa
     assert len(summary["recordings"]) == 2
     for rrd in summary["recordings"]:
         assert Path(rrd).stat().st_size > 10_000
+
+
+def test_view_with_truth_shows_the_ground_truth_meshes_beside_the_markers(tmp_path):
+    from rerun.chunk import RrdReader
+
+    from grabdata.capture import generate_session
+    from grabdata.pipeline.executors import LocalExecutor
+    from grabdata.pipeline.runner import run_stage
+    from grabdata.view import write_recording
+
+    session = generate_session(tmp_path / "cap", subjects=1, objects=["mug"], intents=["lift"], seconds=1.0, seed=1, progress=False, workers=1)
+    root = tmp_path / "root"
+    run_stage("ingest", Store(root), {"sources": [str(tmp_path / "cap")]}, executor=LocalExecutor(1), progress=False)
+    run_stage("fit_objects", Store(root), {}, executor=LocalExecutor(1), progress=False)
+    rrd = write_recording(root, "s1_mug_lift_1", truth=session.truth)
+    entities = {c.entity_path for c in RrdReader(rrd).stream()}
+    assert {"/world/markers", "/world/mug", "/world/truth/mug", "/world/truth/right_hand"} <= entities, entities
