@@ -23,13 +23,13 @@ Example::
 
 from __future__ import annotations
 
-import os
 import struct
-import tempfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
+
+from grabdata.io.atomic import atomic_path
 
 __all__ = ["PROCESSORS", "STORAGES", "write_c3d"]
 
@@ -415,16 +415,7 @@ def write_c3d(path, points, labels: Sequence[str], rate: float, *, units: str = 
 
 
 def _atomic_write(path: Path, parts: Sequence[bytes]) -> None:
-    """Write bytes to a temporary file beside `path`, fsync, and rename over it."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            for part in parts:
-                f.write(part)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    """Write the parts to ``path`` atomically (see :func:`grabdata.io.atomic.atomic_path`)."""
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        for part in parts:
+            f.write(part)

@@ -75,6 +75,7 @@ from mcap.records import (
 )
 from mcap.writer import MCAP0_MAGIC
 
+from grabdata.io.atomic import fsync_dir
 from grabdata import __version__
 
 # --- schema versions -------------------------------------------------------
@@ -666,7 +667,7 @@ class McapSequenceWriter:
             os.fsync(self._file.fileno())
             self._file.close()
             os.replace(self._tmp, self.path)
-            _fsync_dir(self.path.parent)
+            fsync_dir(self.path.parent)
         except BaseException:
             self.abort()
             raise
@@ -1076,20 +1077,6 @@ def _default_threads() -> int:
     except AttributeError:  # not on Linux
         cpus = os.cpu_count() or 1
     return max(1, min(MAX_THREADS, cpus))
-
-
-def _fsync_dir(folder: Path) -> None:
-    """Make a rename in `folder` durable (no-op where directories can't be opened)."""
-    try:
-        fd = os.open(folder, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
 
 
 def write_markers_mcap(

@@ -18,6 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from grabdata.io.atomic import atomic_write_bytes
+
 #: Largest plausible bounding-box diagonal of a graspable object, metres.
 MAX_DIAGONAL = 3.0
 #: Smallest plausible bounding-box diagonal of a graspable object, metres.
@@ -248,14 +250,5 @@ def export(obj: ObjectModel, path: str | os.PathLike) -> Path:
     data = obj.as_trimesh().export(file_type=fmt)
     if isinstance(data, str):
         data = data.encode("utf-8")
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        with open(tmp, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    atomic_write_bytes(path, data)
     return path
