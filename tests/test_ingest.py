@@ -241,3 +241,9 @@ def test_analog_channels_and_renamed_labels_reach_their_tables(tmp_path):
     assert report.notes["s1_mug_use_1"]
     labels = load_markers(root, "s1_mug_use_1").labels
     assert len(set(labels)) == 4 and labels[0] == "s1:RTHM"
+
+
+def test_bad_input_into_a_new_root_creates_nothing(tmp_path):
+    r = runner.invoke(app, ["ingest", str(tmp_path / "missing.c3d"), "--root", str(tmp_path / "fresh")])
+    assert r.exit_code == 2 and "no such file" in r.output
+    assert not (tmp_path / "fresh").exists()

@@ -79,10 +79,10 @@ def run_stage(
     stage = get_stage(stage) if isinstance(stage, str) else stage
     executor = executor or LocalExecutor()
     report = StageReport(stage.name)
+    units = stage.plan(store, params) if units is None else units  # before the lock: bad input leaves no root behind
+    report.planned = len(units)
     with store.lock():
         store.clear_staging()
-        units = stage.plan(store, params) if units is None else units
-        report.planned = len(units)
         config_hash = stage_config_hash(stage, params)
         todo = []
         for unit in units:
