@@ -1,0 +1,77 @@
+"""GrabNet dataset preparation (GRAB supplementary S.9.1): frame filters, object splits, BPS, RefineNet noise.
+
+    >>> from grabdata.splits import make_basis, BPSCache, filter_frames, SplitConfig, perturb
+    >>> cache = BPSCache(make_basis(seed=0))        # 4096 points, 0.15 m ball
+    >>> cache.encode("mug").shape                   # (1, 4096) metres
+    (1, 4096)
+    >>> SplitConfig().assign("mug")
+    'test'
+
+Modules: :mod:`~grabdata.splits.bps` (basis point sets),
+:mod:`~grabdata.splits.filters` (rules i-v), :mod:`~grabdata.splits.config`
+(object-held-out splits), :mod:`~grabdata.splits.noise` (RefineNet inputs).
+"""
+
+from grabdata.splits.bps import (
+    BPS_RADIUS,
+    N_BASIS,
+    N_SURFACE_POINTS,
+    SAMPLINGS,
+    BPSCache,
+    BPSEncoding,
+    encode,
+    make_basis,
+    object_points,
+    sample_surface,
+)
+from grabdata.splits.config import (
+    SPLIT_NAMES,
+    TEST_OBJECTS,
+    VAL_OBJECTS,
+    SplitConfig,
+    SplitError,
+    assign_split,
+    check_disjoint,
+)
+from grabdata.splits.filters import (
+    KEPT,
+    RULE_NAMES,
+    FilterResult,
+    FilterThresholds,
+    FrameContacts,
+    counts_from_ids,
+    filter_frames,
+    finger_counts,
+)
+from grabdata.splits.noise import MANOParams, NoiseVariances, perturb
+
+__all__ = [
+    "BPS_RADIUS",
+    "BPSCache",
+    "BPSEncoding",
+    "FilterResult",
+    "FilterThresholds",
+    "FrameContacts",
+    "KEPT",
+    "MANOParams",
+    "NoiseVariances",
+    "N_BASIS",
+    "N_SURFACE_POINTS",
+    "RULE_NAMES",
+    "SAMPLINGS",
+    "SPLIT_NAMES",
+    "SplitConfig",
+    "SplitError",
+    "TEST_OBJECTS",
+    "VAL_OBJECTS",
+    "assign_split",
+    "check_disjoint",
+    "counts_from_ids",
+    "encode",
+    "filter_frames",
+    "finger_counts",
+    "make_basis",
+    "object_points",
+    "perturb",
+    "sample_surface",
+]
