@@ -223,6 +223,34 @@ def fit(
 
 
 @app.command()
+def contact(
+    root: Annotated[Path, typer.Argument(help="Root with body_pose and object_pose (fitted, or a capture's truth root).")],
+    exact: Annotated[bool, typer.Option("--exact", help="Brute-force exact distances (the slow reference; seconds per frame).")] = False,
+    contact_distance: Annotated[float, typer.Option(help="A vertex this close (m) to the other surface, or inside it, is in contact.")] = 0.0045,
+    executor: ExecutorOpt = "local",
+    address: AddressOpt = None,
+    workers: WorkersOpt = None,
+) -> None:
+    """Annotate per-vertex hand–object contact, part labels and penetration for every sequence of ROOT."""
+    from grabdata.pipeline.executors import make_executor
+    from grabdata.pipeline.runner import run_stage
+    from grabdata.store import Store
+
+    if not root.is_dir():
+        raise _fail(InputError(f"{root}: no such folder"))
+    params = {"exact": exact, "contact_distance": contact_distance}
+    try:
+        ex = make_executor(executor, workers=workers, address=address)
+        try:
+            report = run_stage("contact", Store(root), params, executor=ex)
+        finally:
+            ex.close()
+    except GrabdataError as exc:
+        raise _fail(exc) from None
+    _print_report(report)
+
+
+@app.command()
 def demo(
     out_dir: Annotated[Path, typer.Option("--out", help="Folder for the demo's capture, root and recordings.")] = Path("grabdata-demo"),
     seed: Annotated[int, typer.Option(help="Seed of the synthetic session.")] = 0,
@@ -247,13 +275,14 @@ def capture(
     seconds: Annotated[float, typer.Option(help="Length of each sequence, seconds.")] = 4.0,
     seed: Annotated[int, typer.Option(help="Session seed: the same seed writes the same bytes.")] = 0,
     repetitions: Annotated[int, typer.Option(help="Sequences per subject × object × intent.")] = 1,
+    body: Annotated[Optional[bool], typer.Option("--body/--no-body", help="Include the whole body (IK behind the hands, 45 body markers); default: grabdata.capture.session.BODY_MODEL.")] = None,
 ) -> None:
     """Write a synthetic capture session: Vicon-like C3D files (S.8 noise, occlusion) and their ground truth."""
     from grabdata.capture import generate_session
 
     try:
         summary = generate_session(out_dir, subjects=subjects, objects=objects.split(","), intents=intents.split(","),
-                                   seconds=seconds, seed=seed, repetitions=repetitions, progress=True)
+                                   seconds=seconds, seed=seed, repetitions=repetitions, progress=True, body=body)
     except GrabdataError as exc:
         raise _fail(exc) from None
     out.print(f"wrote {len(summary.files)} C3D files ({summary.frames} frames) to {summary.out}; "

@@ -1,0 +1,28 @@
+"""Hand-object contact: per-frame, per-vertex distances, penetration, contact labels and part ids.
+
+    >>> from grabdata.contact import hand_to_object, object_to_hand, contact_labels
+    >>> from grabdata.objects import get_object
+    >>> from grabdata.objects.sdf import object_sdf
+    >>> sdf = object_sdf(get_object("mug"))               # built once per object
+    >>> d = hand_to_object(sdf, hand_vertices_obj)        # (B, V) metres, + outside
+    >>> s = object_to_hand(hand_vertices_obj, faces, sdf.vertices, hand_sdf=d)
+    >>> labels = contact_labels(d, s, hand.part_labels)   # binary, parts, S.4 correspondences
+
+:mod:`grabdata.contact.distance` measures, :mod:`grabdata.contact.labels`
+decides, :mod:`grabdata.contact.stage` writes the ``contact`` table.
+"""
+
+from grabdata.contact.distance import CONTACT_BAND, SurfaceDistance, hand_to_object, object_to_hand, to_object_frame
+from grabdata.contact.labels import CONTACT_DISTANCE, ContactLabels, contact_labels, penetration_stats
+
+__all__ = [
+    "CONTACT_BAND",
+    "CONTACT_DISTANCE",
+    "ContactLabels",
+    "SurfaceDistance",
+    "contact_labels",
+    "hand_to_object",
+    "object_to_hand",
+    "penetration_stats",
+    "to_object_frame",
+]

@@ -1,0 +1,267 @@
+"""The ``contact`` pipeline stage: per-frame hand-object contact of every sequence with hand and object poses.
+
+One work unit per sequence that has both a ``body_pose`` and an
+``object_pose`` table in the root (the capture's ground truth, or the
+fitting stages' output). For each hand model in body_pose (right_hand,
+left_hand) and each frame: pose the open hand (:class:`HandModel`, float64),
+move it into the object's frame, measure both distance fields
+(:mod:`grabdata.contact.distance`), label contact
+(:mod:`grabdata.contact.labels`) and write one ``contact`` row. Frames are
+processed in batches; the object's grid SDF is built once per process.
+
+Parameters (pipeline config ``[contact]``):
+
+* ``contact_distance`` (m, default 0.0045, :data:`~grabdata.contact.labels.CONTACT_DISTANCE`);
+* ``band`` (m, default 0.010): hand → object distances are exact inside it
+  (object → hand ones out to ``contact_distance`` + :data:`OBJECT_BAND_MARGIN`);
+* ``exact`` (default false): brute-force reference distances (slow: seconds per frame);
+* ``batch_frames`` (default 64): frames per batch.
+
+Register it with the runner by importing this module
+(``import grabdata.contact.stage``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import torch
+from scipy.spatial.transform import Rotation
+
+from grabdata import schema
+from grabdata.contact.distance import CONTACT_BAND, hand_to_object, object_to_hand, to_object_frame
+from grabdata.contact.labels import CONTACT_DISTANCE, ContactLabels, contact_labels
+from grabdata.errors import InputError
+from grabdata.io import parquet
+from grabdata.pipeline.stage import Stage, WorkUnit, register
+from grabdata.store import Artifact, Store, hash_file
+
+__all__ = ["CONTACT", "HAND_MODELS", "OBJECT_BAND_MARGIN", "contact_table", "sequence_contact"]
+
+#: body_pose model names this stage reads, and the HandModel side of each.
+HAND_MODELS = {"right_hand": "right", "left_hand": "left"}
+#: Frames posed and measured at once (bounds memory to some tens of MB).
+DEFAULT_BATCH_FRAMES = 64
+#: Object → hand distances are needed only up to the contact threshold: they
+#: are measured exactly out to ``contact_distance`` plus this (metres), and
+#: reported +inf beyond (a third less work per frame than the full 10 mm band).
+OBJECT_BAND_MARGIN = 0.001
+
+
+def _pick(arts: list[Artifact]) -> Artifact:
+    """One artifact of a table for a unit: a fit beats the capture's ground truth."""
+    return sorted(arts, key=lambda a: (a.stage == "capture", a.path))[0]
+
+
+def plan_contact(store: Store, params: Mapping[str, Any]) -> list[WorkUnit]:
+    body: dict[str, list[Artifact]] = {}
+    objs: dict[str, list[Artifact]] = {}
+    for a in store.find(table="body_pose"):
+        body.setdefault(a.unit, []).append(a)
+    for a in store.find(table="object_pose"):
+        objs.setdefault(a.unit, []).append(a)
+    units = []
+    for key in sorted(set(body) & set(objs)):
+        b, o = _pick(body[key]), _pick(objs[key])
+        units.append(WorkUnit(key=key, inputs={"body_pose": b.hash, "object_pose": o.hash},
+                              payload={"root": str(store.root), "body_pose": b.path, "object_pose": o.path}))
+    return units
+
+
+@functools.lru_cache(maxsize=2)
+def _hand(side: str):
+    from grabdata.models.hand import HandModel
+
+    return HandModel(side, dtype=torch.float64)
+
+
+def _stack(col, n: int, name: str, origin: str) -> np.ndarray:
+    try:
+        a = np.asarray(col.to_pylist(), dtype=np.float64)
+    except ValueError:
+        raise InputError(f"{origin}: column {name!r} has rows of different lengths; expected {n} values per row") from None
+    if a.ndim != 2 or (n and a.shape[1] != n):
+        raise InputError(f"{origin}: column {name!r} must hold {n} values per row, got shape {a.shape}")
+    return a
+
+
+def sequence_contact(side: str, hand: Mapping[str, np.ndarray], obj, rotation: np.ndarray, translation: np.ndarray, *,
+                     contact_distance: float = CONTACT_DISTANCE, band: float = CONTACT_BAND, exact: bool = False,
+                     batch_frames: int = DEFAULT_BATCH_FRAMES, progress=None) -> ContactLabels:
+    """Contact of one hand with one object over T frames.
+
+    side: "right" or "left". hand: ``global_orient`` (T, 3) rad, ``pose``
+    (T, 45) rad, ``transl`` (T, 3) m, ``betas`` (T, k) arrays (body_pose
+    columns). obj: an ObjectModel. rotation: (T, 3, 3) object → world;
+    translation: (T, 3) m; frames with NaN (pose missing) get no contact and
+    NaN penetration. progress: optional callable(frames_done) after each batch.
+    Returns :class:`ContactLabels` with B = T.
+    """
+    from grabdata.objects.sdf import object_sdf
+
+    model = _hand(side)
+    sdf = object_sdf(obj)
+    faces = model.faces.numpy()
+    parts = model.part_labels.numpy()
+    T = len(rotation)
+    V, N = model.num_vertices, len(sdf.vertices)
+    out = ContactLabels(np.zeros((T, N), bool), np.zeros((T, N), np.uint8), np.zeros((T, V), bool),
+                        np.full((T, N), -1, np.int64), np.zeros((T, N, 3)), np.full((T, 3), np.nan))
+    valid = np.isfinite(rotation).all((1, 2)) & np.isfinite(translation).all(1)
+    for name in ("global_orient", "pose", "transl", "betas"):
+        valid &= np.isfinite(hand[name]).all(1)
+    idx = np.flatnonzero(valid)
+    with _one_thread():
+        for s in range(0, len(idx), batch_frames):
+            _batch(model, sdf, faces, parts, hand, rotation, translation, idx[s : s + batch_frames], out,
+                   contact_distance, band, exact)
+            if progress is not None:
+                progress(s + min(batch_frames, len(idx) - s))
+    return out
+
+
+@contextlib.contextmanager
+def _one_thread():
+    """torch on one thread inside (reductions in a fixed order: byte-identical outputs), restored after."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(n)
+
+
+def _batch(model, sdf, faces, parts, hand, rotation, translation, f, out, contact_distance, band, exact) -> None:
+    """Pose, measure and label frames ``f`` (n,) int, writing into ``out`` (ContactLabels over all frames)."""
+    with torch.no_grad():
+        posed = model(torch.from_numpy(hand["global_orient"][f]), torch.from_numpy(hand["pose"][f]),
+                      torch.from_numpy(hand["transl"][f]), torch.from_numpy(hand["betas"][f])).vertices.numpy()
+    pv = to_object_frame(posed, rotation[f], translation[f])
+    d = hand_to_object(sdf, pv, band=band, exact=exact)
+    surf = object_to_hand(pv, faces, sdf.vertices, hand_sdf=d, band=min(band, contact_distance + OBJECT_BAND_MARGIN),
+                          exact=exact)
+    lab = contact_labels(d, surf, parts, contact_distance)
+    for k, x in enumerate(lab):
+        out[k][f] = x
+
+
+def _lists(mask: np.ndarray, values: np.ndarray | None, typ: pa.DataType) -> pa.ListArray:
+    """One list per row of ``mask`` (R, N): the True positions' indices (or ``values`` there)."""
+    rows, cols = np.nonzero(mask)
+    offsets = np.zeros(len(mask) + 1, dtype=np.int32)
+    np.cumsum(mask.sum(1), out=offsets[1:])
+    vals = cols if values is None else values[rows, cols]
+    if pa.types.is_fixed_size_list(typ):
+        inner = pa.FixedSizeListArray.from_arrays(pa.array(np.ascontiguousarray(vals, np.float32).reshape(-1)), typ.list_size)
+    else:
+        inner = pa.array(vals.astype(typ.to_pandas_dtype()), type=typ)
+    return pa.ListArray.from_arrays(pa.array(offsets), inner)
+
+
+def contact_table(sequence: str, times: np.ndarray, frames: np.ndarray, model: str, labels: ContactLabels) -> pa.Table:
+    """The ``contact`` rows (partition keys excluded) of one hand over a sequence's frames.
+
+    times: (T,) float64 s; frames: (T,) int frame ids; labels: B = T.
+    """
+    s = schema.load("contact").arrow(with_partition=False)
+    T = len(frames)
+    pen = labels.penetration.astype(np.float32)
+    cols = {
+        "sequence": pa.array([sequence] * T).dictionary_encode(),
+        "frame": pa.array(np.asarray(frames, np.int32)),
+        "time": pa.array(np.asarray(times, np.float64)),
+        "model": pa.array([model] * T).dictionary_encode(),
+        "object_vertices": _lists(labels.object_contact, None, pa.int32()),
+        "object_parts": _lists(labels.object_contact, labels.object_parts, pa.uint8()),
+        "hand_faces": _lists(labels.object_contact, labels.hand_face, pa.int32()),
+        "hand_barycentric": _lists(labels.object_contact, labels.hand_barycentric, s.field("hand_barycentric").type.value_type),
+        "hand_vertices": _lists(labels.hand_contact, None, pa.int32()),
+        "n_contact": pa.array(labels.object_contact.sum(1).astype(np.int32)),
+        "penetration_max": pa.array(pen[:, 0]),
+        "penetration_mean": pa.array(pen[:, 1]),
+        "penetration_median": pa.array(pen[:, 2]),
+    }
+    return pa.table(cols)
+
+
+def run_contact(unit: WorkUnit, staging: Path, params: Mapping[str, Any]) -> tuple[list[Artifact], list[str]]:
+    from grabdata.objects import get_object, list_objects
+
+    root = Path(unit.payload["root"])
+    bp_path, op_path = root / unit.payload["body_pose"], root / unit.payload["object_pose"]
+    bp = parquet.read_table(bp_path, "body_pose")
+    op = parquet.read_table(op_path, "object_pose")
+    notes: list[str] = []
+    known = set(list_objects())
+    names = sorted({n for n in op.column("model").to_pylist() if n in known})
+    if not names:
+        return [], [f"{op_path}: no catalog object in object_pose; no contact computed"]
+    name = names[0]
+    if len(names) > 1:
+        notes.append(f"several objects ({', '.join(names)}); contact computed for {name} only")
+    obj = get_object(name)
+    omodel = np.asarray(op.column("model").to_pylist())
+    orow = np.flatnonzero(omodel == name)
+    oframe = np.asarray(op.column("frame").to_numpy())[orow]
+    orot = _stack(op.column("rotation").take(orow), 3, "rotation", str(op_path))
+    otr = _stack(op.column("translation").take(orow), 3, "translation", str(op_path))
+    by_frame = {int(f): k for k, f in enumerate(oframe)}
+    bmodel = np.asarray(bp.column("model").to_pylist())
+    tables = []
+    kw = dict(contact_distance=float(params.get("contact_distance", CONTACT_DISTANCE)),
+              band=float(params.get("band", CONTACT_BAND)), exact=bool(params.get("exact", False)),
+              batch_frames=int(params.get("batch_frames", DEFAULT_BATCH_FRAMES)))
+    if not kw["contact_distance"] < kw["band"]:
+        raise InputError(f"[contact] contact_distance ({kw['contact_distance']}) must be below band ({kw['band']}); fix the pipeline config")
+    for model in dict.fromkeys(bmodel.tolist()):
+        if model not in HAND_MODELS:
+            continue
+        rows = np.flatnonzero(bmodel == model)
+        frames = np.asarray(bp.column("frame").to_numpy())[rows]
+        order = np.argsort(frames, kind="stable")
+        rows, frames = rows[order], frames[order]
+        take = lambda c: bp.column(c).take(rows)  # noqa: E731
+        hand = {"global_orient": _stack(take("global_orient"), 3, "global_orient", str(bp_path)),
+                "pose": _stack(take("pose"), 45, "pose", str(bp_path)),
+                "transl": _stack(take("transl"), 3, "transl", str(bp_path)),
+                "betas": _stack(take("betas"), 0, "betas", str(bp_path))}
+        k = np.array([by_frame.get(int(f), -1) for f in frames])
+        rot = np.full((len(frames), 3, 3), np.nan)
+        tr = np.full((len(frames), 3), np.nan)
+        have = k >= 0
+        if have.any():
+            rv = orot[k[have]]
+            ok = np.isfinite(rv).all(1)
+            mats = np.full((len(rv), 3, 3), np.nan)
+            mats[ok] = Rotation.from_rotvec(rv[ok]).as_matrix()
+            rot[have], tr[have] = mats, otr[k[have]]
+        if (~have).any():
+            notes.append(f"{model}: {int((~have).sum())} frames without an object pose; no contact there")
+        labels = sequence_contact(HAND_MODELS[model], hand, obj, rot, tr, **kw)
+        times = np.asarray(bp.column("time").to_numpy())[rows]
+        tables.append(contact_table(unit.key, times, frames, model, labels))
+    if not tables:
+        return [], notes + [f"{bp_path}: no right_hand or left_hand rows in body_pose; no contact computed"]
+    s = schema.load("contact")
+    rel = unit.payload["body_pose"].replace("body_pose/", "contact/", 1)
+    parquet.write_table(pa.concat_tables(tables), staging / rel, s)
+    art = Artifact(path=rel, table="contact", schema=s.tag, hash=hash_file(staging / rel), size=(staging / rel).stat().st_size,
+                   stage="contact", unit=unit.key)
+    return [art], notes
+
+
+CONTACT = register(
+    Stage(
+        name="contact",
+        version=1,
+        plan=plan_contact,
+        run=run_contact,
+        description="body_pose + object_pose → contact (per-frame contact vertices, part ids, S.4 correspondences, penetration)",
+    )
+)
