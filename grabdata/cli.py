@@ -200,26 +200,57 @@ def view(
 @app.command()
 def fit(
     root: Annotated[Path, typer.Argument(help="Dataset root with ingested sequences.")],
+    betas_root: Annotated[Optional[Path], typer.Option("--betas-root", help="Root whose body_pose holds each subject's known shape (S.8), e.g. a capture's truth; default: mean shape.")] = None,
+    seed: Annotated[int, typer.Option(help="Seed of stage I's frame picker (and 1-ring start with --init ring).")] = 0,
+    init: Annotated[str, typer.Option(help="Stage I start: nominal (the marker set) or ring (S.8: random 1-ring points).")] = "nominal",
     executor: ExecutorOpt = "local",
     address: AddressOpt = None,
     workers: WorkersOpt = None,
 ) -> None:
-    """Fit every sequence of ROOT: objects' rigid poses from their markers (object_pose)."""
+    """Fit every sequence of ROOT: objects' rigid poses (object_pose), hands by MoSh-style stage I + II (body_pose, marker_placement)."""
     from grabdata.pipeline.executors import make_executor
     from grabdata.pipeline.runner import run_stage
     from grabdata.store import Store
 
     if not root.is_dir():
         raise _fail(InputError(f"{root}: no such folder; ingest C3D files into it first (grabdata ingest FILES --root {root})"))
+    hands = {"seed": seed, "init": init, **({"betas_root": str(betas_root)} if betas_root else {})}
     try:
         ex = make_executor(executor, workers=workers, address=address)
         try:
-            report = run_stage("fit_objects", Store(root), {}, executor=ex)
+            reports = [run_stage("fit_objects", Store(root), {}, executor=ex), run_stage("fit_hands", Store(root), hands, executor=ex)]
         finally:
             ex.close()
     except GrabdataError as exc:
         raise _fail(exc) from None
-    _print_report(report)
+    for report in reports:
+        _print_report(report)
+
+
+eval_app = typer.Typer(help="Evaluate a stage's output against ground truth.", no_args_is_help=True)
+app.add_typer(eval_app, name="eval")
+
+
+@eval_app.command("fit")
+def eval_fit(
+    root: Annotated[Path, typer.Argument(help="A fitted root (grabdata fit).")],
+    truth: Annotated[Path, typer.Option("--truth", help="The capture's ground-truth root (OUT/truth).")],
+    json_out: Annotated[Optional[Path], typer.Option("--json", help="Write the figures as JSON here.")] = None,
+) -> None:
+    """Table S.1's figures (stage-I latent markers, stage-II vertex-to-vertex) and object pose error, beside GRAB's."""
+    from grabdata.fit.metrics import evaluate, format_report, object_pose_error
+
+    for p in (root, truth):
+        if not p.is_dir():
+            raise _fail(InputError(f"{p}: no such folder"))
+    try:
+        report = evaluate(truth, root)
+        report["object_pose"] = object_pose_error(truth, root)
+    except (GrabdataError, KeyError, FileNotFoundError) as exc:
+        raise _fail(InputError(f"cannot evaluate {root} against {truth}: {exc}")) from None
+    out.print(format_report(report), highlight=False)
+    if json_out:
+        json_out.write_text(json.dumps(report, indent=2) + "\n")
 
 
 @app.command()

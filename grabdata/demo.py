@@ -41,12 +41,21 @@ def run_demo(out: str | Path = "grabdata-demo", *, seed: int = 0, workers: int |
     console.print(f"[bold]2/4[/bold] running {DEMO_CONFIG.name} into {root}")
     config = load_config(DEMO_CONFIG)
     config["ingest"] = {**config.get("ingest", {}), "sources": [str(capture)]}
+    if "fit_hands" in config["pipeline"]["stages"]:
+        config["fit_hands"] = {**config.get("fit_hands", {}), "betas_root": str(session.truth)}
     reports = run_pipeline(config, root, executor=LocalExecutor(workers))
 
-    console.print("[bold]3/4[/bold] validating the root")
+    console.print("[bold]3/4[/bold] validating the root and evaluating the fit against the ground truth")
     problems = Store(root).validate()
     if problems:
         raise StoreError("demo root failed validation:\n" + "\n".join(problems))
+    evaluation = None
+    if "fit_hands" in config["pipeline"]["stages"]:
+        from grabdata.fit.metrics import evaluate, format_report, object_pose_error
+
+        evaluation = evaluate(session.truth, root)
+        evaluation["object_pose"] = object_pose_error(session.truth, root)
+        console.print(format_report(evaluation), highlight=False)
 
     console.print("[bold]4/4[/bold] writing rerun recordings")
     recordings = [str(write_recording(root, seq, truth=session.truth)) for seq in sequence_ids(root)]
@@ -58,6 +67,9 @@ def run_demo(out: str | Path = "grabdata-demo", *, seed: int = 0, workers: int |
         "root": str(root),
         "stages": [r.to_json() | {"ran": len(r.ran), "skipped": len(r.skipped)} for r in reports],
         "sequences": info["sequences"],
+        "fit_vs_truth_mm": None if evaluation is None else {
+            "stage_i": evaluation["stage_i"], "stage_ii": evaluation["stage_ii"],
+            "object_translation": evaluation["object_pose"]["translation_mm"]},
         "frames": info["frames"],
         "recordings": recordings,
         "next": [f"grabdata info {root}", f"rerun {recordings[0]}" if recordings else ""],

@@ -16,7 +16,8 @@ def test_demo_runs_capture_ingest_fit_validate_and_recordings(tmp_path, monkeypa
     assert r.exit_code == 0, r.output
     summary = json.loads(r.output[r.output.index("{"):])
     assert summary["sequences"] == 2 and summary["c3d_files"] == 2
-    assert [s["stage"] for s in summary["stages"]] == ["ingest", "fit_objects"]
+    assert [s["stage"] for s in summary["stages"]] == ["ingest", "fit_objects", "fit_hands"]
+    assert summary["fit_vs_truth_mm"]["stage_ii"]["mean"] < 15  # a real fit, not noise
     assert all(s["failed"] == {} for s in summary["stages"])
     assert Store(summary["root"]).validate() == [] and Store(summary["truth"]).validate() == []
     assert len(summary["recordings"]) == 2

@@ -72,6 +72,7 @@ def register(stage: Stage) -> Stage:
 def _load_stages() -> None:
     """Import the modules that register the built-in stages."""
     import grabdata.contact.stage  # noqa: F401
+    import grabdata.fit.hands_stage  # noqa: F401
     import grabdata.fit.objects_stage  # noqa: F401
     import grabdata.ingest.stage  # noqa: F401
 

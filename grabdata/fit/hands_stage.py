@@ -1,0 +1,267 @@
+"""The ``fit_hands`` pipeline stage: both hands' MoSh-style fit (stage I placement per subject, stage II pose per frame) from their labelled markers.
+
+A hand's markers are the labels ``<subject>:R…`` (right) and ``<subject>:L…``
+(left) whose names are in the Vicon-style hand set of
+:mod:`grabdata.capture.markers` (``s1:RIF2``, ``s1:LWRA``); other labels of the
+subject are ignored and reported. Per work unit (one ingested sequence):
+
+1. stage I (:func:`grabdata.fit.mosh.fit_placement`) on the frames of every
+   sequence of the unit's subject, pooled (the same result in every unit of
+   that subject, so each unit depends on all of the subject's marker files);
+   started from the nominal hand set moved to random points of its vertices'
+   1-rings (GRAB S.8's protocol; ``init = "nominal"`` starts from the set itself);
+2. stage II (:func:`grabdata.fit.mosh.fit_frames`) on the sequence.
+
+Outputs: ``body_pose`` per sequence (flag ``fit``; ``interpolated`` where the
+hand had no visible marker; residual = RMS marker residual, metres) and, from
+the unit of the subject's first sequence, ``marker_placement/subject=S/S.parquet``
+(flag ``fit``). Betas are known (S.8): read from ``betas_root``'s
+``body_pose`` (e.g. a synthetic capture's truth), else the mean shape (zeros).
+
+Parameters (the ``[fit_hands]`` table of a pipeline config):
+
+* ``betas_root``: a root whose ``body_pose`` holds each subject's betas (default: none, mean shape);
+* ``seed``: stage I's frame picker and 1-ring start (default 0);
+* ``init``: ``"ring"`` (default, S.8's evaluation start) or ``"nominal"``;
+* ``stage_i_frames``: frames of stage I (default 12, MoSh's).
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import torch
+
+from grabdata.errors import InputError
+
+from grabdata import schema
+from grabdata.fit import mosh
+from grabdata.io import parquet
+from grabdata.pipeline.stage import Stage, WorkUnit, register
+from grabdata.query import load_markers
+from grabdata.store import Artifact, Store, hash_file
+
+__all__ = ["FIT_HANDS", "nominal_marker_set", "hand_columns", "body_pose_table", "placement_table"]
+
+SIDES = ("right", "left")
+#: Stage-I seed when the config gives none (frame picker and 1-ring start).
+DEFAULT_SEED = 0
+
+
+def _subject_of(path: str) -> str:
+    for part in Path(path).parts:
+        if part.startswith("subject="):
+            return part.split("=", 1)[1]
+    return Path(path).stem.split("_", 1)[0]
+
+
+def plan_fit_hands(store: Store, params: Mapping[str, Any]) -> list[WorkUnit]:
+    arts = [a for a in store.find(stage="ingest", table="markers") if a.path.endswith(".parquet")]
+    by_subject: dict[str, list] = {}
+    for a in arts:
+        by_subject.setdefault(_subject_of(a.path), []).append(a)
+    units = []
+    for subject, group in sorted(by_subject.items()):
+        group = sorted(group, key=lambda a: a.unit)
+        combined = hashlib.sha256("".join(a.hash for a in group).encode()).hexdigest()
+        for i, a in enumerate(group):
+            units.append(WorkUnit(
+                key=a.unit,
+                inputs={"markers": a.hash, "subject_markers": combined},
+                payload={"root": str(store.root), "markers": a.path, "subject": subject,
+                         "sequences": [g.unit for g in group], "writes_placement": i == 0},
+            ))
+    return sorted(units, key=lambda u: u.key)
+
+
+@functools.lru_cache(maxsize=4)
+def _hand(side: str):
+    from grabdata.models.hand import HandModel
+
+    return HandModel(side, dtype=torch.float64)
+
+
+def nominal_marker_set(side: str, betas):
+    """The capture's Vicon-style 21-marker set on the shaped rest hand (:class:`grabdata.capture.markers.MarkerSet`)."""
+    from grabdata.capture import markers as vm
+
+    hand = _hand(side)
+    with torch.no_grad():
+        rest = hand(betas=torch.as_tensor(np.asarray(betas, np.float64))[None])
+    parts = hand.weights.argmax(1).numpy()
+    axes = hand.pose_mean.reshape(15, 3).numpy()
+    axes = axes / np.linalg.norm(axes, axis=1, keepdims=True)
+    return vm.hand_marker_set(side, rest.vertices[0].numpy(), hand.faces.numpy(), rest.joints[0].numpy(),
+                              parts, hand.tip_vertices.numpy(), axes)
+
+
+def hand_columns(labels, subject: str, names) -> tuple[list[int], list[str]]:
+    """Columns of ``labels`` holding ``<subject>:<name>`` for each of ``names`` (-1 where absent), and the subject's unknown labels."""
+    index = {lab: j for j, lab in enumerate(labels)}
+    cols = [index.get(f"{subject}:{n}", -1) for n in names]
+    known = {f"{subject}:{n}" for n in names}
+    return cols, [lab for lab in labels if lab.startswith(f"{subject}:") and lab not in known]
+
+
+def _points(m, cols) -> np.ndarray:
+    """(T, M, 3) float64 metres of the given columns, NaN for absent ones."""
+    out = np.full((len(m.times), len(cols), 3), np.nan)
+    for k, j in enumerate(cols):
+        if j >= 0:
+            out[:, k] = m.points[:, j]
+    return out
+
+
+def _betas(params: Mapping[str, Any], subject: str, side: str) -> np.ndarray:
+    root = params.get("betas_root")
+    if not root:
+        return np.zeros(10)
+    import pyarrow.compute as pc
+
+    path = Path(root) / "body_pose"
+    if not path.exists():
+        raise InputError(f"betas_root {root} has no body_pose table; set fit_hands.betas_root to a root with ground-truth shapes (a capture's truth) or remove it")
+    t = parquet.read_table(path, "body_pose", filter=(pc.field("subject") == subject), columns=["model", "betas"])
+    models = [str(x) for x in t.column("model").to_pylist()]
+    rows = [i for i, mm in enumerate(models) if mm == f"{side}_hand"]
+    if not rows:
+        raise InputError(f"betas_root {root} has no {side}_hand rows for subject {subject}; fit it with the mean shape by removing betas_root")
+    return np.asarray(t.column("betas")[rows[0]].as_py(), np.float64)
+
+
+def _fsl(a: np.ndarray, n: int) -> pa.FixedSizeListArray:
+    return pa.FixedSizeListArray.from_arrays(pa.array(np.ascontiguousarray(a, np.float32).reshape(-1)), n)
+
+
+def _lists(a: np.ndarray) -> pa.ListArray:
+    n, k = a.shape
+    return pa.ListArray.from_arrays(pa.array(np.arange(0, n * k + 1, k, dtype=np.int32)), pa.array(np.ascontiguousarray(a, np.float32).reshape(-1)))
+
+
+def body_pose_table(sequence: str, times: np.ndarray, fits: Mapping[str, tuple[mosh.FrameFit, np.ndarray]]) -> pa.Table:
+    """``body_pose`` rows (partition keys excluded) of fitted hands: fits maps model → (FrameFit, betas (10,))."""
+    cols: dict[str, list] = {k: [] for k in ("model", "go", "pose", "transl", "betas", "res", "flag")}
+    T = len(times)
+    for model, (fit, betas) in fits.items():
+        cols["model"] += [model] * T
+        cols["go"].append(fit.global_orient)
+        cols["pose"].append(fit.hand_pose)
+        cols["transl"].append(fit.transl)
+        cols["betas"].append(np.broadcast_to(betas, (T, len(betas))))
+        cols["res"].append(fit.rms)
+        cols["flag"] += ["fit" if v > 0 else "interpolated" for v in fit.visible]
+    n = len(cols["model"])
+    return pa.table({
+        "sequence": pa.array([sequence] * n).dictionary_encode(),
+        "frame": pa.array(np.tile(np.arange(T, dtype=np.int32), len(fits))),
+        "time": pa.array(np.tile(np.asarray(times, np.float64), len(fits))),
+        "model": pa.array(cols["model"]).dictionary_encode(),
+        "global_orient": _fsl(np.concatenate(cols["go"]), 3),
+        "pose": _lists(np.concatenate(cols["pose"])),
+        "transl": _fsl(np.concatenate(cols["transl"]), 3),
+        "betas": _lists(np.concatenate(cols["betas"])),
+        "residual": pa.array(np.concatenate(cols["res"]).astype(np.float32)),
+        "flag": pa.array(cols["flag"]).dictionary_encode(),
+    })
+
+
+def placement_table(fits: Mapping[str, tuple[list[str], mosh.PlacementFit, np.ndarray]]) -> pa.Table:
+    """``marker_placement`` rows (partition keys excluded): fits maps model → (names, PlacementFit, vertex (M,))."""
+    rows: dict[str, list] = {k: [] for k in ("model", "marker", "vertex", "face", "bary", "offset", "rest")}
+    for model, (names, fit, vertex) in fits.items():
+        rows["model"] += [model] * len(names)
+        rows["marker"] += list(names)
+        rows["vertex"].append(vertex)
+        rows["face"].append(fit.placement.face)
+        rows["bary"].append(fit.placement.barycentric)
+        rows["offset"].append(fit.placement.offset)
+        rows["rest"].append(fit.rest)
+    n = len(rows["marker"])
+    return pa.table({
+        "model": pa.array(rows["model"]).dictionary_encode(),
+        "marker": pa.array(rows["marker"], pa.string()),
+        "vertex": pa.array(np.concatenate(rows["vertex"]).astype(np.int32)),
+        "face": pa.array(np.concatenate(rows["face"]).astype(np.int32)),
+        "barycentric": _fsl(np.concatenate(rows["bary"]), 3),
+        "offset": pa.array(np.concatenate(rows["offset"]).astype(np.float32)),
+        "rest": _fsl(np.concatenate(rows["rest"]), 3),
+        "flag": pa.array(["fit"] * n).dictionary_encode(),
+    })
+
+
+def _nearest_vertex(shaped: mosh.ShapedHand, placement: mosh.Placement) -> np.ndarray:
+    corners = shaped.faces.numpy()[placement.face]
+    return corners[np.arange(len(corners)), np.argmax(placement.barycentric, axis=1)].astype(np.int64)
+
+
+def run_fit_hands(unit: WorkUnit, staging: Path, params: Mapping[str, Any]) -> tuple[list[Artifact], list[str]]:
+    # one torch thread from the first op: deterministic, and safe in a worker forked
+    # from a driver whose OpenMP pool is already running
+    with mosh.torch_deterministic():
+        return _run(unit, staging, params)
+
+
+def _run(unit: WorkUnit, staging: Path, params: Mapping[str, Any]) -> tuple[list[Artifact], list[str]]:
+    root = Path(unit.payload["root"])
+    subject = unit.payload["subject"]
+    seed = int(params.get("seed", DEFAULT_SEED))
+    n_frames = int(params.get("stage_i_frames", 12))
+    m = load_markers(root, unit.key)
+    others = {s: (m if s == unit.key else load_markers(root, s)) for s in unit.payload["sequences"]}
+    notes: list[str] = []
+    frame_fits, place_fits = {}, {}
+    seen_unknown: list[set] = []
+    for side in SIDES:
+        model = f"{side}_hand"
+        betas = _betas(params, subject, side)
+        nominal = nominal_marker_set(side, betas)
+        names = list(nominal.names)
+        cols, unknown = hand_columns(m.labels, subject, names)
+        seen_unknown.append(set(unknown))
+        if sum(c >= 0 for c in cols) < 3:
+            notes.append(f"{model}: fewer than 3 of its markers in {unit.key}; no fit")
+            continue
+        shaped = mosh.ShapedHand(_hand(side), betas)
+        pooled = np.concatenate([_points(s, hand_columns(s.labels, subject, names)[0]) for s in others.values()])
+        if params.get("init", "ring") == "nominal":
+            init = mosh.Placement(nominal.face, nominal.barycentric, nominal.offset)
+        else:
+            rng = np.random.default_rng(np.random.SeedSequence([seed, SIDES.index(side), 0x1A]))
+            init = mosh.random_ring_placement(shaped.faces.numpy(), nominal.vertex, nominal.offset, rng)
+        pfit = mosh.fit_placement(shaped, pooled, init, names=names, n_frames=n_frames, seed=seed)
+        ffit = mosh.fit_frames(shaped, pfit.placement, _points(m, cols), names=names)
+        frame_fits[model] = (ffit, betas)
+        place_fits[model] = (names, pfit, _nearest_vertex(shaped, pfit.placement))
+    unknown = sorted(set.intersection(*seen_unknown)) if seen_unknown else []
+    if unknown:
+        notes.append(f"{subject}: labels in neither hand's marker set, ignored: {', '.join(unknown)}")
+    if not frame_fits:
+        return [], notes + ["no hand markers in the sequence"]
+    arts = []
+    rel = unit.payload["markers"].replace("markers/", "body_pose/", 1)
+    s = schema.load("body_pose")
+    parquet.write_table(body_pose_table(unit.key, m.times, frame_fits), staging / rel, s)
+    arts.append(Artifact(path=rel, table="body_pose", schema=s.tag, hash=hash_file(staging / rel), size=(staging / rel).stat().st_size, stage="fit_hands", unit=unit.key))
+    if unit.payload["writes_placement"]:
+        rel = f"marker_placement/subject={subject}/{subject}.parquet"
+        s = schema.load("marker_placement")
+        parquet.write_table(placement_table(place_fits), staging / rel, s)
+        arts.append(Artifact(path=rel, table="marker_placement", schema=s.tag, hash=hash_file(staging / rel), size=(staging / rel).stat().st_size, stage="fit_hands", unit=unit.key))
+    return arts, notes
+
+
+FIT_HANDS = register(
+    Stage(
+        name="fit_hands",
+        version=1,
+        plan=plan_fit_hands,
+        run=run_fit_hands,
+        description="labelled hand markers → marker_placement (stage I, per subject) + body_pose (stage II, per frame)",
+    )
+)

@@ -1,0 +1,703 @@
+"""MoSh-style hand fitting: stage I (latent marker placement) and stage II (per-frame pose), batched Levenberg-Marquardt in torch.
+
+A marker sits on the hand's surface at a face ``f`` and barycentric weights
+``b`` (they sum to 1), ``offset`` metres out along the face's unit normal, as
+:mod:`grabdata.capture.markers` places them:
+
+    marker = sum_k b_k v_k + offset * n(v_0, v_1, v_2),   v_k the posed corners of f.
+
+Only the few vertices that carry markers are skinned (:class:`ShapedHand`),
+so a frame costs ~60 vertices instead of the whole mesh.
+
+Stage II (:func:`fit_frames`), per frame, minimises ``0.5 |r|^2`` over
+``x = (global_orient (3), hand_pose (45), transl (3))`` with residuals
+
+* data: ``(marker(x) - observed) / MARKER_SIGMA`` on visible markers (NaN = absent);
+* pose prior: ``sqrt(prior_weight * precision) * (hand_pose - pose_mean)``, the
+  model's Gaussian prior (:func:`grabdata.models.hand.pose_prior_penalty`);
+* joint limits: ``(excess over the limits) / LIMIT_SIGMA``
+  (:func:`grabdata.models.hand.joint_limit_penalty`);
+* temporal (second pass only): ``(x_t - (2 x_{t-1} - x_{t-2})) / TEMPORAL_SIGMA``,
+  the constant-velocity prediction from the first pass's previous two frames.
+
+The first pass tracks the sequence in chunks of ``chunk`` frames optimised
+together (each frame independent, one batched solve): the wrist of every frame
+starts from a rigid (Kabsch) fit of the back-of-hand markers, the fingers from
+the last frame of the previous chunk (warm start). The second pass adds the
+temporal term and refines all frames at once from the first pass's result.
+Jacobians are analytic (:func:`skinned_with_jacobian`; tests check them
+against autograd); the iteration schedule is fixed, so the
+same input gives the same bytes (float64, deterministic algorithms, one thread).
+
+Stage I (:func:`fit_placement`) optimises, per subject and hand, the marker
+placements jointly with the poses of ``n_frames`` frames (MoSh's 12) picked by
+a seeded picker that prefers frames where every marker is visible. A
+placement's barycentric weights move freely (two per marker; the point may
+leave its face a little, on the face's plane), and after each round each point
+is re-projected to the nearest point of the rest mesh, which picks its face
+anew; the offset is the marker's known stand-off (MoSh fixes it too). Betas
+are known (GRAB S.8). One long round (40 LM iterations) measured better than
+several short ones: re-starting from re-projected points let the placement drift.
+
+Example::
+
+    hand = HandModel("right", dtype=torch.float64)
+    shaped = ShapedHand(hand, betas)                       # betas (10,)
+    placement = fit_placement(shaped, points, init).placement   # points (T, M, 3) metres, NaN missing
+    fit = fit_frames(shaped, placement, points)            # fit.hand_pose (T, 45) radians
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from grabdata.fit.rigid import kabsch
+from grabdata.models.hand import PARENTS, HandModel
+from grabdata.models.lbs import axis_angle_to_matrix, skew
+
+__all__ = [
+    "MARKER_SIGMA",
+    "LIMIT_SIGMA",
+    "TEMPORAL_SIGMA",
+    "PALM_MARKERS",
+    "Placement",
+    "ShapedHand",
+    "FrameFit",
+    "PlacementFit",
+    "torch_deterministic",
+    "marker_positions",
+    "markers_with_jacobian",
+    "skinned_with_jacobian",
+    "rest_markers",
+    "closest_points_on_mesh",
+    "pick_frames",
+    "random_ring_placement",
+    "fit_frames",
+    "fit_placement",
+]
+
+#: Marker noise the data term is scaled by, metres (GRAB S.8: 1 mm per axis).
+MARKER_SIGMA = 0.001
+#: A joint-limit excess of this many radians costs as much as one sigma of marker error.
+LIMIT_SIGMA = 0.01
+#: Constant-velocity prediction tolerance of the temporal term: radians for
+#: global orient and hand pose, metres for translation. At 60 Hz a finger at
+#: 30 rad/s^2 departs from constant velocity by ~0.01 rad per frame.
+TEMPORAL_SIGMA = (0.05, 0.05, 0.005)
+#: Weight of the model's Gaussian pose prior (1 = the prior as it stands).
+PRIOR_WEIGHT = 1.0
+#: Stage I: how far (metres, one sigma) a latent marker may wander from its initial guess
+#: (the gauge: markers sliding together while the poses follow them). Tuned on
+#: synthetic captures: 0.005–0.02 m give stage-I medians within ~0.5 mm.
+PLACEMENT_SIGMA = 0.01
+#: Markers that ride the palm (joint 0) and give the wrist's rigid start, by name suffix.
+PALM_MARKERS = ("MC2", "MC3", "MC4", "MC5", "WRA", "WRB")
+#: Levenberg-Marquardt damping: start, and factor up / down on a rejected / accepted step.
+LM_DAMPING = 1e-3
+LM_UP, LM_DOWN = 10.0, 0.3
+#: Parameters per frame: global orient 3, hand pose 45, translation 3.
+NX = 51
+
+
+@contextlib.contextmanager
+def torch_deterministic(threads: int = 1) -> Iterator[None]:
+    """Deterministic algorithms and a fixed thread count inside; the previous settings after."""
+    old_threads = torch.get_num_threads()
+    old_det = torch.are_deterministic_algorithms_enabled()
+    torch.set_num_threads(threads)
+    torch.use_deterministic_algorithms(True)
+    try:
+        yield
+    finally:
+        torch.use_deterministic_algorithms(old_det)
+        torch.set_num_threads(old_threads)
+
+
+@dataclass(frozen=True)
+class Placement:
+    """Where M markers sit on a hand's surface.
+
+    face: (M,) int64 face ids. barycentric: (M, 3) float64, weights of the
+    face's corners (sum 1). offset: (M,) float64, metres along the face normal.
+    """
+
+    face: np.ndarray
+    barycentric: np.ndarray
+    offset: np.ndarray
+
+    def __post_init__(self):
+        M = len(self.face)
+        if np.shape(self.barycentric) != (M, 3) or np.shape(self.offset) != (M,):
+            raise ValueError(f"placement needs face (M,), barycentric (M, 3), offset (M,); got {np.shape(self.face)}, {np.shape(self.barycentric)}, {np.shape(self.offset)}")
+
+
+class ShapedHand:
+    """A hand model with known betas, reduced to what fitting needs (float64 torch buffers).
+
+    State: v_shaped (V, 3) metres, the shaped rest vertices; j_rest (16, 3)
+    metres; weights (V, 16); faces (F, 3) int64; pose_mean, pose_precision
+    (45,); limit_lower, limit_upper (45,) radians; side.
+    """
+
+    def __init__(self, model: HandModel, betas):
+        if not model.flat_hand_mean:
+            raise ValueError("fitting needs HandModel(..., flat_hand_mean=True): poses are absolute, as GRAB stores them")
+        betas = torch.as_tensor(np.asarray(betas, np.float64)).reshape(1, -1)
+        if betas.shape[1] > model.shapedirs.shape[-1]:
+            raise ValueError(f"betas must have at most {model.shapedirs.shape[-1]} values, got {betas.shape[1]}")
+        k = betas.shape[1]
+        f64 = torch.float64
+        sd, jsd = model.shapedirs[..., :k].to(f64), model.joint_shapedirs[..., :k].to(f64)
+        self.side = model.side
+        self.betas = betas[0].numpy().copy()
+        self.v_shaped = model.v_template.to(f64) + torch.einsum("vck,k->vc", sd, betas[0])
+        self.j_rest = model.j_template.to(f64) + torch.einsum("jck,k->jc", jsd, betas[0])
+        self.weights = model.weights.to(f64)
+        self.faces = model.faces.clone()
+        self.pose_mean = model.pose_mean.to(f64)
+        self.pose_precision = model.pose_precision.to(f64)
+        self.limit_lower = model.limit_lower.to(f64).reshape(45)
+        self.limit_upper = model.limit_upper.to(f64).reshape(45)
+        self.part = model.weights.argmax(1).numpy()
+
+    def skin(self, x: torch.Tensor, vertices: torch.Tensor | None = None) -> torch.Tensor:
+        """Posed vertices: x (B, 51) = (global_orient, hand_pose, transl) → (B, S, 3) metres.
+
+        vertices: (S,) int64 subset (default all). Same maths as ``HandModel.forward``
+        (column vectors, ``G_j = G_parent @ [R_j | J_j - J_parent]``), written
+        without in-place ops so that ``torch.func`` transforms it.
+        """
+        B = x.shape[0]
+        pose = x[:, :48].reshape(B, 16, 3)
+        R = axis_angle_to_matrix(pose)  # (B, 16, 3, 3)
+        J = self.j_rest
+        Rg, tg = [R[:, 0]], [J[0].expand(B, 3)]
+        for j in range(1, 16):
+            p = PARENTS[j]
+            Rg.append(Rg[p] @ R[:, j])
+            tg.append(tg[p] + torch.einsum("bij,j->bi", Rg[p], J[j] - J[p]))
+        Rg = torch.stack(Rg, 1)  # (B, 16, 3, 3)
+        tg = torch.stack(tg, 1)  # (B, 16, 3)
+        shift = tg - torch.einsum("bjik,jk->bji", Rg, J)
+        w = self.weights if vertices is None else self.weights[vertices]
+        v = self.v_shaped if vertices is None else self.v_shaped[vertices]
+        Rb = torch.einsum("sj,bjik->bsik", w, Rg)
+        sb = torch.einsum("sj,bji->bsi", w, shift)
+        return torch.einsum("bsik,sk->bsi", Rb, v) + sb + x[:, None, 48:51]
+
+
+def _face_point(tri: torch.Tensor, bary: torch.Tensor, offset: torch.Tensor) -> torch.Tensor:
+    """Marker centres: tri (..., M, 3, 3) corners, bary (..., M, 3), offset (M,) → (..., M, 3)."""
+    n = torch.linalg.cross(tri[..., 1, :] - tri[..., 0, :], tri[..., 2, :] - tri[..., 0, :])
+    n = n / torch.sqrt((n * n).sum(-1, keepdim=True) + 1e-30)
+    return (bary[..., None] * tri).sum(-2) + offset[:, None] * n
+
+
+def marker_positions(shaped: ShapedHand, placement: Placement, x: torch.Tensor) -> torch.Tensor:
+    """Marker centres of posed hands: x (B, 51) → (B, M, 3) float64, metres."""
+    corners = shaped.faces[torch.as_tensor(placement.face)]  # (M, 3)
+    uniq, inv = torch.unique(corners.reshape(-1), return_inverse=True)
+    verts = shaped.skin(x, uniq)
+    tri = verts[:, inv.reshape(-1)].reshape(x.shape[0], -1, 3, 3)
+    return _face_point(tri, torch.as_tensor(placement.barycentric), torch.as_tensor(placement.offset, dtype=torch.float64))
+
+
+def rest_markers(shaped: ShapedHand, placement: Placement) -> np.ndarray:
+    """Marker centres on the shaped rest mesh: (M, 3) float64, metres."""
+    tri = shaped.v_shaped[shaped.faces[torch.as_tensor(placement.face)]]
+    return _face_point(tri, torch.as_tensor(placement.barycentric), torch.as_tensor(placement.offset, dtype=torch.float64)).numpy()
+
+
+# ----------------------------------------------------------------------------
+# Geometry helpers (numpy)
+# ----------------------------------------------------------------------------
+
+
+def closest_points_on_mesh(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Nearest surface point of a triangle mesh, brute force over faces.
+
+    points: (P, 3) float64 metres; vertices: (V, 3); faces: (F, 3) int64.
+    Returns face (P,) int64, barycentric (P, 3) float64 (inside the face) and
+    distance (P,) float64 metres.
+    """
+    points = np.asarray(points, np.float64)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"points must be (P, 3), got {points.shape}")
+    tri = np.asarray(vertices, np.float64)[faces]  # (F, 3, 3)
+    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+    p = points[:, None]  # (P, 1, 3)
+    ab, ac = b - a, c - a
+    # barycentric of the projection onto each face's plane
+    d00, d01, d11 = (ab * ab).sum(-1), (ab * ac).sum(-1), (ac * ac).sum(-1)
+    ap = p - a
+    d20, d21 = (ap * ab).sum(-1), (ap * ac).sum(-1)
+    den = np.maximum(d00 * d11 - d01 * d01, 1e-30)
+    v = (d11 * d20 - d01 * d21) / den
+    w = (d00 * d21 - d01 * d20) / den
+    u = 1 - v - w
+    inside = (u >= 0) & (v >= 0) & (w >= 0)
+    best_bary = np.stack([u, v, w], -1)
+    cand = [np.where(inside[..., None], best_bary, np.nan)]
+    # the three edges: clamp the projection onto each segment
+    for i, j in ((0, 1), (1, 2), (2, 0)):
+        e = tri[:, j] - tri[:, i]
+        t = np.clip(((p - tri[:, i]) * e).sum(-1) / np.maximum((e * e).sum(-1), 1e-30), 0.0, 1.0)
+        bb = np.zeros(t.shape + (3,))
+        bb[..., i] = 1 - t
+        bb[..., j] = t
+        cand.append(bb)
+    best_d = np.full(inside.shape, np.inf)
+    out_b = np.zeros(inside.shape + (3,))
+    for bb in cand:
+        q = np.einsum("pfk,fkc->pfc", np.nan_to_num(bb), tri)
+        d = np.linalg.norm(p - q, axis=-1)
+        d = np.where(np.isnan(bb[..., 0]), np.inf, d)
+        better = d < best_d
+        best_d = np.where(better, d, best_d)
+        out_b = np.where(better[..., None], np.nan_to_num(bb), out_b)
+    f = np.argmin(best_d, axis=1)
+    rows = np.arange(len(points))
+    return f.astype(np.int64), out_b[rows, f], best_d[rows, f]
+
+
+def random_ring_placement(faces: np.ndarray, vertex: np.ndarray, offset: np.ndarray, rng: np.random.Generator) -> Placement:
+    """Random placements in the 1-ring of given vertices (GRAB S.8's stage I start).
+
+    faces: (F, 3) int64; vertex: (M,) int64, the true marker vertices;
+    offset: (M,) metres. Each marker gets a face chosen uniformly among those
+    around its vertex and a uniform point of that face.
+    """
+    face, bary = [], []
+    for v in np.asarray(vertex):
+        ring = np.flatnonzero((faces == v).any(1))
+        face.append(int(ring[rng.integers(len(ring))]))
+        r1, r2 = rng.random(2)
+        s = np.sqrt(r1)
+        bary.append((1 - s, s * (1 - r2), s * r2))  # uniform on the triangle
+    return Placement(np.array(face, np.int64), np.array(bary, np.float64), np.asarray(offset, np.float64).copy())
+
+
+def pick_frames(visible: np.ndarray, n: int, seed: int) -> np.ndarray:
+    """Stage I's frames: ``n`` sorted frame ids, seeded, preferring frames with every marker visible.
+
+    visible: (T, M) bool. The candidates (every marker seen, or else the
+    frames with the most markers seen) are cut into n consecutive blocks and
+    one frame is drawn from each, so the picks spread over the sequence.
+    """
+    visible = np.asarray(visible, bool)
+    T = len(visible)
+    if T == 0:
+        raise ValueError("no frames to pick from: the sequence is empty")
+    count = visible.sum(1)
+    full = np.flatnonzero(count == visible.shape[1])
+    cand = full if len(full) >= n else np.sort(np.argsort(-count, kind="stable")[: max(n, len(full))])
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0x3051]))
+    if len(cand) <= n:
+        return np.sort(cand)
+    blocks = np.array_split(cand, n)
+    return np.array([b[rng.integers(len(b))] for b in blocks], np.int64)
+
+
+# ----------------------------------------------------------------------------
+# Levenberg-Marquardt over independent frames
+# ----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class FrameFit:
+    """Stage II result for T frames.
+
+    global_orient: (T, 3) float64 radians; hand_pose: (T, 45) radians;
+    transl: (T, 3) metres; rms: (T,) float64 metres, RMS distance of the
+    visible markers from the fitted ones (NaN with none visible);
+    visible: (T,) int, markers seen.
+    """
+
+    global_orient: np.ndarray
+    hand_pose: np.ndarray
+    transl: np.ndarray
+    rms: np.ndarray
+    visible: np.ndarray
+
+    @property
+    def x(self) -> np.ndarray:
+        """(T, 51) float64: global orient, hand pose, translation."""
+        return np.concatenate([self.global_orient, self.hand_pose, self.transl], 1)
+
+
+def _right_jacobian(aa: torch.Tensor) -> torch.Tensor:
+    """SO(3) right Jacobians: ``R(a + da) ≈ R(a) exp(Jr(a) da)``; aa (..., 3) radians → (..., 3, 3)."""
+    t2 = (aa * aa).sum(-1)
+    small = t2 < 1e-8
+    t = torch.sqrt(torch.where(small, torch.ones_like(t2), t2))
+    c1 = torch.where(small, 0.5 - t2 / 24, (1 - torch.cos(t)) / torch.where(small, 1.0, t2))
+    c2 = torch.where(small, 1.0 / 6 - t2 / 120, (t - torch.sin(t)) / (torch.where(small, 1.0, t2) * t))
+    K = skew(aa)
+    eye = torch.eye(3, dtype=aa.dtype)
+    return eye - c1[..., None, None] * K + c2[..., None, None] * (K @ K)
+
+
+def _descendants() -> torch.Tensor:
+    """D (16, 16) float64: D[k, j] = 1 when joint k is j or one of its ancestors."""
+    D = torch.zeros(16, 16, dtype=torch.float64)
+    for j in range(16):
+        k = j
+        while k >= 0:
+            D[k, j] = 1.0
+            k = PARENTS[k]
+    return D
+
+
+_DESC = _descendants()
+
+
+def skinned_with_jacobian(shaped: ShapedHand, x: torch.Tensor, vertices: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Posed vertices and their analytic Jacobian.
+
+    x: (B, 51) float64 (global orient, hand pose, transl); vertices: (S,) int64.
+    Returns v (B, S, 3) metres and dv (B, S, 3, 51), metres per radian / per metre.
+    A vertex ``v' = sum_j w_j p_j``, ``p_j = Rg_j (v - J_j) + o_j + transl``;
+    turning joint k by ``dθ`` spins its subtree at the world angular velocity
+    ``Rg_k Jr(θ_k) dθ`` about its world position ``o_k``, so
+    ``dv'/dθ_k = (Rg_k Jr(θ_k))^T-columns × (P_k - W_k o_k)`` with ``W_k``,
+    ``P_k`` the weight and weighted points of the joints below k (k included).
+    """
+    B = x.shape[0]
+    pose = x[:, :48].reshape(B, 16, 3)
+    R = axis_angle_to_matrix(pose)
+    Jr = _right_jacobian(pose)
+    J = shaped.j_rest
+    Rg, tg = [R[:, 0]], [J[0].expand(B, 3)]
+    for j in range(1, 16):
+        p = PARENTS[j]
+        Rg.append(Rg[p] @ R[:, j])
+        tg.append(tg[p] + torch.einsum("bij,j->bi", Rg[p], J[j] - J[p]))
+    Rg = torch.stack(Rg, 1)  # (B, 16, 3, 3)
+    o = torch.stack(tg, 1)  # (B, 16, 3)
+    A = Rg @ Jr  # (B, 16, 3, 3): column i = world angular velocity per unit θ_k,i
+    w = shaped.weights[vertices]  # (S, 16)
+    rest = shaped.v_shaped[vertices]
+    pj = torch.einsum("bjik,sjk->bsji", Rg, rest[:, None] - J[None]) + o[:, None]  # (B, S, 16, 3)
+    v = torch.einsum("sj,bsji->bsi", w, pj)
+    WD = w[:, None, :] * _DESC[None]  # (S, 16 k, 16 j)
+    P = torch.einsum("skj,bsjc->bskc", WD, pj)
+    q = P - WD.sum(-1)[None, :, :, None] * o[:, None]  # (B, S, 16, 3)
+    At = A.transpose(-1, -2)  # (B, 16, 3 i, 3 c)
+    dv = torch.linalg.cross(At[:, None].expand(B, len(vertices), 16, 3, 3), q[:, :, :, None, :].expand(B, len(vertices), 16, 3, 3), dim=-1)
+    dv = dv.reshape(B, len(vertices), 48, 3).transpose(-1, -2)  # (B, S, 3, 48)
+    eye = torch.eye(3, dtype=x.dtype).expand(B, len(vertices), 3, 3)
+    return v + x[:, None, 48:51], torch.cat([dv, eye], -1)
+
+
+def markers_with_jacobian(shaped: ShapedHand, placement: Placement, x: torch.Tensor):
+    """Marker centres and Jacobians: x (B, 51) → (m (B, M, 3), dm/dx (B, M, 3, 51), corners (B, M, 3, 3)).
+
+    corners are the posed face corners (rows), whose differences are the
+    derivatives of a marker by its barycentric weights.
+    """
+    corners = shaped.faces[torch.as_tensor(placement.face)]
+    uniq, inv = torch.unique(corners.reshape(-1), return_inverse=True)
+    v, dv = skinned_with_jacobian(shaped, x, uniq)
+    B, M = x.shape[0], len(placement.face)
+    tri = v[:, inv].reshape(B, M, 3, 3)
+    dtri = dv[:, inv].reshape(B, M, 3, 3, -1)  # (B, M, corner, xyz, N)
+    bary = torch.as_tensor(placement.barycentric, dtype=torch.float64)
+    off = torch.as_tensor(placement.offset, dtype=torch.float64)
+    e1, e2 = tri[:, :, 1] - tri[:, :, 0], tri[:, :, 2] - tri[:, :, 0]
+    de1, de2 = dtri[:, :, 1] - dtri[:, :, 0], dtri[:, :, 2] - dtri[:, :, 0]
+    c = torch.linalg.cross(e1, e2)
+    norm = torch.sqrt((c * c).sum(-1, keepdim=True))
+    n = c / norm
+    N = dtri.shape[-1]
+    dc = torch.linalg.cross(de1, e2[..., None].expand(-1, -1, -1, N), dim=-2) + torch.linalg.cross(e1[..., None].expand(-1, -1, -1, N), de2, dim=-2)
+    dn = (dc - n[..., None] * (n[..., None] * dc).sum(-2, keepdim=True)) / norm[..., None]
+    m = (bary[..., None] * tri).sum(-2) + off[:, None] * n
+    dm = torch.einsum("mk,bmkcn->bmcn", bary, dtri) + off[:, None, None] * dn
+    return m, dm, tri
+
+
+def _prior_system(shaped: ShapedHand, x: torch.Tensor, prior_weight: float):
+    """Pose prior and joint limits: (residuals (B, 90), diagonal Jacobian on hand_pose (B, 90))."""
+    hp = x[:, 3:48]
+    sp = torch.sqrt(prior_weight * shaped.pose_precision)
+    prior = sp * (hp - shaped.pose_mean)
+    lo, hi = shaped.limit_lower - hp, hp - shaped.limit_upper
+    excess = torch.relu(lo) + torch.relu(hi)
+    dex = ((hi > 0).double() - (lo > 0).double()) / LIMIT_SIGMA
+    return torch.cat([prior, excess / LIMIT_SIGMA], 1), torch.cat([sp.expand_as(prior), dex], 1)
+
+
+def _prior_residuals(shaped: ShapedHand, x: torch.Tensor, prior_weight: float) -> torch.Tensor:
+    """Pose prior and joint-limit residuals: x (B, 51) → (B, 90)."""
+    return _prior_system(shaped, x, prior_weight)[0]
+
+
+def _temporal_scale() -> torch.Tensor:
+    """(51,) float64: 1 / TEMPORAL_SIGMA per parameter of a frame."""
+    s = torch.cat([torch.full((3,), 1 / TEMPORAL_SIGMA[0]), torch.full((45,), 1 / TEMPORAL_SIGMA[1]), torch.full((3,), 1 / TEMPORAL_SIGMA[2])])
+    return s.to(torch.float64)
+
+
+class _Frames:
+    """Gauss-Newton system of B independent frames (state: observations, mask, terms' weights)."""
+
+    def __init__(self, shaped, placement, obs, mask, prior_weight, target=None, tscale=None):
+        self.shaped, self.placement, self.obs, self.mask = shaped, placement, obs, mask
+        self.prior_weight, self.target, self.tscale = prior_weight, target, tscale
+        self.w = mask[..., None].double() / MARKER_SIGMA  # (B, M, 1)
+
+    def cost(self, x: torch.Tensor) -> torch.Tensor:
+        m = marker_positions(self.shaped, self.placement, x)
+        r = ((m - self.obs) * self.w).reshape(len(x), -1)
+        c = (r * r).sum(1) + (_prior_residuals(self.shaped, x, self.prior_weight) ** 2).sum(1)
+        if self.target is not None:
+            c = c + (((x - self.target) * self.tscale) ** 2).sum(1)
+        return c
+
+    def system(self, x: torch.Tensor):
+        """(cost (B,), gradient J^T r (B, N), J^T J (B, N, N))."""
+        B = len(x)
+        m, dm, _ = markers_with_jacobian(self.shaped, self.placement, x)
+        r = ((m - self.obs) * self.w).reshape(B, -1)
+        Jd = (dm * self.w[..., None]).reshape(B, -1, NX)
+        H = Jd.transpose(1, 2) @ Jd
+        g = (Jd.transpose(1, 2) @ r[..., None])[..., 0]
+        rp, dp = _prior_system(self.shaped, x, self.prior_weight)
+        diag = torch.zeros(B, NX, dtype=x.dtype)
+        diag[:, 3:48] = dp[:, :45] ** 2 + dp[:, 45:] ** 2
+        g[:, 3:48] += dp[:, :45] * rp[:, :45] + dp[:, 45:] * rp[:, 45:]
+        cost = (r * r).sum(1) + (rp * rp).sum(1)
+        if self.target is not None:
+            rt = (x - self.target) * self.tscale
+            diag = diag + self.tscale**2
+            g = g + self.tscale * rt
+            cost = cost + (rt * rt).sum(1)
+        return cost, g, H + torch.diag_embed(diag)
+
+
+def _lm(system, cost, x: torch.Tensor, iterations: int) -> torch.Tensor:
+    """Batched Levenberg-Marquardt over independent problems, a fixed number of iterations.
+
+    system: x (B, N) → (cost (B,), J^T r (B, N), J^T J (B, N, N)); cost: x → (B,).
+    Per problem a step is kept only if it lowers the cost (damping × LM_DOWN),
+    else the damping grows by LM_UP. Returns x (B, N).
+    """
+    B, N = x.shape
+    lam = torch.full((B,), LM_DAMPING, dtype=x.dtype)
+    for _ in range(iterations):
+        c, g, H = system(x)
+        d = torch.diagonal(H, dim1=1, dim2=2)
+        A = H + torch.diag_embed(lam[:, None] * (d + 1e-6))
+        step = torch.linalg.solve(A, -g[..., None])[..., 0]
+        x_new = x + step
+        ok = cost(x_new) < c
+        x = torch.where(ok[:, None], x_new, x)
+        lam = torch.where(ok, lam * LM_DOWN, lam * LM_UP).clamp(1e-9, 1e9)
+    return x
+
+
+def _rigid_start(shaped: ShapedHand, placement: Placement, palm: np.ndarray, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Wrist start per frame from the palm markers: (global_orient (T, 3), transl (T, 3), ok (T,) bool)."""
+    from scipy.spatial.transform import Rotation
+
+    rest = rest_markers(shaped, placement)[palm]  # (P, 3), rest frame, zero pose
+    Q = obs[:, palm]
+    w = np.isfinite(Q[..., 0]).astype(np.float64)
+    T = len(obs)
+    R, t, _ = kabsch(np.broadcast_to(rest, (T,) + rest.shape), np.nan_to_num(Q), w)
+    ok = np.isfinite(t).all(1)
+    R = np.where(ok[:, None, None], R, np.eye(3))
+    go = Rotation.from_matrix(R).as_rotvec()
+    J0 = shaped.j_rest[0].numpy()
+    # posed palm point = R0 (v - J0) + J0 + transl  ⇒  transl = t - J0 + R0 J0
+    tr = np.where(ok[:, None], t - J0 + np.einsum("tij,j->ti", R, J0), 0.0)
+    return go, tr, ok
+
+
+def _palm_columns(names, M: int) -> np.ndarray:
+    if names is None:
+        return np.arange(M)
+    cols = [i for i, n in enumerate(names) if any(n.endswith(s) for s in PALM_MARKERS)]
+    return np.array(cols if len(cols) >= 3 else range(M), np.int64)
+
+
+def _check_points(points, M: int) -> np.ndarray:
+    points = np.asarray(points, np.float64)
+    if points.ndim != 3 or points.shape[1:] != (M, 3):
+        raise ValueError(f"points must be (T, {M}, 3) metres (one column per placed marker, NaN where missing), got {points.shape}")
+    return points
+
+
+def fit_frames(shaped: ShapedHand, placement: Placement, points, *, names=None, chunk: int = 32,
+               iterations: int = 8, temporal_iterations: int = 3, prior_weight: float = PRIOR_WEIGHT,
+               init: np.ndarray | None = None) -> FrameFit:
+    """Stage II: every frame's hand pose from its markers (see the module docstring).
+
+    shaped: the hand with its betas. placement: the M markers' placement.
+    points: (T, M, 3) float, metres, NaN where a marker is missing. names: (M,)
+    marker names (the palm markers, :data:`PALM_MARKERS`, give the wrist's
+    rigid start; all markers when None). chunk: frames solved together in the
+    tracking pass. iterations / temporal_iterations: LM iterations per chunk
+    and of the temporal pass (0 skips it). init: (51,) start of the first frame's
+    pose (default: the rigid wrist start and the model's mean pose).
+    Returns a :class:`FrameFit`.
+    """
+    M = len(placement.face)
+    obs_np = _check_points(points, M)
+    T = len(obs_np)
+    mask_np = np.isfinite(obs_np).all(-1)
+    palm = _palm_columns(names, M)
+    with torch_deterministic():
+        go0, tr0, ok = _rigid_start(shaped, placement, palm, obs_np)
+        obs = torch.from_numpy(np.nan_to_num(obs_np))
+        mask = torch.from_numpy(mask_np)
+        x_all = torch.zeros(T, NX, dtype=torch.float64)
+        prev = torch.cat([torch.zeros(3), shaped.pose_mean, torch.zeros(3)]).to(torch.float64) if init is None else torch.as_tensor(np.asarray(init, np.float64))
+        last_go, last_tr = prev[:3], prev[48:]
+        for s in range(0, T, chunk):
+            e = min(T, s + chunk)
+            x0 = prev.expand(e - s, NX).clone()
+            for i in range(s, e):  # the wrist from its rigid fit; else from the last frame solved
+                if ok[i]:
+                    x0[i - s, :3] = torch.from_numpy(go0[i])
+                    x0[i - s, 48:] = torch.from_numpy(tr0[i])
+                else:
+                    x0[i - s, :3], x0[i - s, 48:] = last_go, last_tr
+            o, m = obs[s:e], mask[s:e]
+            prob = _Frames(shaped, placement, o, m, prior_weight)
+            x = _lm(prob.system, prob.cost, x0, iterations)
+            x_all[s:e] = x
+            prev = x[-1]
+            last_go, last_tr = prev[:3], prev[48:]
+        if temporal_iterations > 0 and T >= 3:
+            target = x_all.clone()
+            target[2:] = 2 * x_all[1:-1] - x_all[:-2]
+            has = torch.zeros(T, 1, dtype=torch.float64)
+            has[2:] = 1.0
+            tscale = _temporal_scale() * has
+            prob = _Frames(shaped, placement, obs, mask, prior_weight, target, tscale)
+            x_all = _lm(prob.system, prob.cost, x_all, temporal_iterations)
+        pred = marker_positions(shaped, placement, x_all).numpy()
+    x = x_all.numpy()
+    d2 = np.where(mask_np, ((pred - np.nan_to_num(obs_np)) ** 2).sum(-1), 0.0)
+    n = mask_np.sum(1)
+    rms = np.where(n > 0, np.sqrt(d2.sum(1) / np.maximum(n, 1)), np.nan)
+    return FrameFit(x[:, :3].copy(), x[:, 3:48].copy(), x[:, 48:].copy(), rms, n)
+
+
+# ----------------------------------------------------------------------------
+# Stage I
+# ----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class PlacementFit:
+    """Stage I result: placement (:class:`Placement`), rest (M, 3) float64 metres,
+    the markers on the shaped rest mesh; frames (K,) int64, the frames used;
+    poses (K, 51) float64, their fitted poses; rms (float, metres) over them."""
+
+    placement: Placement
+    rest: np.ndarray
+    frames: np.ndarray
+    poses: np.ndarray
+    rms: float
+
+
+def fit_placement(shaped: ShapedHand, points, init: Placement, *, names=None, n_frames: int = 12, seed: int = 0,
+                  rounds: int = 1, iterations: int = 40, prior_weight: float = PRIOR_WEIGHT,
+                  placement_sigma: float = PLACEMENT_SIGMA) -> PlacementFit:
+    """Stage I: the latent marker placement of one hand, jointly with the poses of ``n_frames`` frames.
+
+    shaped: the hand with its (known) betas. points: (T, M, 3) float metres,
+    NaN missing. init: the starting placement (M markers; its offsets are kept).
+    names: (M,) marker names (palm markers give the wrist start). seed: the
+    frame picker's seed (:func:`pick_frames`). rounds x iterations: LM
+    iterations, with a re-projection of every marker onto the rest mesh after
+    each round (the joint problem has K * 51 + 2 M unknowns, solved densely). placement_sigma: metres, the prior keeping a marker near its
+    initial guess. Returns a :class:`PlacementFit`.
+    """
+    M = len(init.face)
+    obs_np = _check_points(points, M)
+    frames = pick_frames(np.isfinite(obs_np).all(-1), n_frames, seed)
+    obs_np = obs_np[frames]
+    K = len(frames)
+    mask_np = np.isfinite(obs_np).all(-1)
+    faces_np = shaped.faces.numpy()
+    vrest = shaped.v_shaped.numpy()
+    rest0 = rest_markers(shaped, init)
+    placement = init
+    with torch_deterministic():
+        # poses of the picked frames from the initial placement, each frame on its own
+        fit = fit_frames(shaped, init, obs_np, names=names, chunk=K, iterations=15, temporal_iterations=0, prior_weight=prior_weight)
+        x = torch.from_numpy(fit.x)
+        obs = torch.from_numpy(np.nan_to_num(obs_np))
+        mask = torch.from_numpy(mask_np)
+        offset = torch.as_tensor(init.offset, dtype=torch.float64)
+        anchor = torch.from_numpy(rest0)
+        w = mask[..., None].double() / MARKER_SIGMA  # (K, M, 1)
+        n_pose = K * NX
+        for _ in range(rounds):
+            rest_tri = shaped.v_shaped[shaped.faces[torch.as_tensor(placement.face)]]  # (M, 3, 3)
+            face, off = placement.face, init.offset
+
+            def split(z):
+                uv = z[n_pose:].reshape(M, 2)
+                return z[:n_pose].reshape(K, NX), torch.cat([1 - uv.sum(1, keepdim=True), uv], 1)
+
+            def cost(zb):
+                xp, bary = split(zb[0])
+                pl = Placement(face, bary.numpy(), off)
+                r = (marker_positions(shaped, pl, xp) - obs) * w
+                keep = (_face_point(rest_tri, bary, offset) - anchor) / placement_sigma
+                return ((r * r).sum() + (_prior_residuals(shaped, xp, prior_weight) ** 2).sum() + (keep * keep).sum())[None]
+
+            def system(zb):
+                xp, bary = split(zb[0])
+                pl = Placement(face, bary.numpy(), off)
+                m, dm, tri = markers_with_jacobian(shaped, pl, xp)
+                r = ((m - obs) * w).reshape(-1)
+                Jx = dm * w[..., None]  # (K, M, 3, 51)
+                duv = torch.stack([tri[:, :, 1] - tri[:, :, 0], tri[:, :, 2] - tri[:, :, 0]], -1) * w[..., None]  # (K, M, 3, 2)
+                Jfull = torch.zeros(K, M * 3, n_pose + 2 * M, dtype=torch.float64)
+                for k in range(K):
+                    Jfull[k, :, k * NX:(k + 1) * NX] = Jx[k].reshape(M * 3, NX)
+                eyeM = torch.eye(M, dtype=torch.float64)
+                Jfull[:, :, n_pose:] = (duv[:, :, :, None, :] * eyeM[None, :, None, :, None]).reshape(K, M * 3, 2 * M)
+                Jfull = Jfull.reshape(K * M * 3, -1)
+                H = Jfull.T @ Jfull
+                g = Jfull.T @ r
+                rp, dp = _prior_system(shaped, xp, prior_weight)  # (K, 90)
+                idx = (torch.arange(K)[:, None] * NX + 3 + torch.arange(45)[None]).reshape(-1)
+                H[idx, idx] += (dp[:, :45] ** 2 + dp[:, 45:] ** 2).reshape(-1)
+                g[idx] += (dp[:, :45] * rp[:, :45] + dp[:, 45:] * rp[:, 45:]).reshape(-1)
+                keep = ((_face_point(rest_tri, bary, offset) - anchor) / placement_sigma)  # (M, 3)
+                dk = torch.stack([rest_tri[:, 1] - rest_tri[:, 0], rest_tri[:, 2] - rest_tri[:, 0]], -1) / placement_sigma  # (M, 3, 2)
+                blk = dk.transpose(1, 2) @ dk  # (M, 2, 2)
+                for mm in range(M):
+                    sl = slice(n_pose + 2 * mm, n_pose + 2 * mm + 2)
+                    H[sl, sl] += blk[mm]
+                    g[sl] += dk[mm].T @ keep[mm]
+                c = (r * r).sum() + (rp * rp).sum() + (keep * keep).sum()
+                return c[None], g[None], H[None]
+
+            z = torch.cat([x.reshape(-1), torch.as_tensor(placement.barycentric[:, 1:]).reshape(-1)])[None]
+            z = _lm(system, cost, z, iterations)[0]
+            xp, bary_t = split(z)
+            x = xp
+            bary = bary_t.numpy()
+            # re-project each (possibly off-face) surface point onto the rest mesh
+            surf = np.einsum("mk,mkc->mc", bary, vrest[faces_np[placement.face]])
+            f, b, _ = closest_points_on_mesh(surf, vrest, faces_np)
+            placement = Placement(f, b, init.offset.copy())
+        # the poses again under the final (re-projected) placement
+        prob = _Frames(shaped, placement, obs, mask, prior_weight)
+        x = _lm(prob.system, prob.cost, x, 3)
+        pred = marker_positions(shaped, placement, x).numpy()
+    d2 = ((pred - obs_np) ** 2).sum(-1)[mask_np]
+    rest = rest_markers(shaped, placement)
+    return PlacementFit(placement, rest, frames, x.numpy(), float(np.sqrt(d2.mean())))

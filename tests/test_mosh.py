@@ -1,0 +1,143 @@
+"""MoSh-style hand fitting: analytic Jacobians vs autograd, stage II and stage I on synthetic markers, determinism, the fit_hands stage."""
+
+import numpy as np
+import pytest
+import torch
+
+from grabdata.capture.markers import virtual_markers
+from grabdata.fit import mosh
+from grabdata.fit.hands_stage import nominal_marker_set
+from grabdata.fit.metrics import latent_marker_error, summary, vertex_to_vertex
+from grabdata.models.hand import HandModel
+
+BETAS = np.array([0.5, -0.3, 0.2, -1.0, 0.1, 0.4, -0.2, 0.3, 0.0, -0.5])
+
+
+@pytest.fixture(scope="module")
+def hand():
+    return HandModel("right", dtype=torch.float64)
+
+
+@pytest.fixture(scope="module")
+def motion(hand):
+    """60 frames (60 Hz) of a smooth synthetic hand motion within the joint limits: x (T, 51)."""
+    rng = np.random.default_rng(7)
+    T = 60
+    lo, hi = hand.limit_lower.reshape(45).numpy(), hand.limit_upper.reshape(45).numpy()
+    keys = np.stack([hand.pose_mean.numpy()] + [lo + (hi - lo) * rng.uniform(0.25, 0.75, 45) for _ in range(3)])
+    s = np.linspace(0, 3, T)
+    pose = np.stack([np.interp(s, np.arange(4), keys[:, k]) for k in range(45)], 1)
+    go = np.stack([0.3 * np.sin(s), 0.2 * s, 1.5 + 0.1 * s], 1)
+    tr = np.stack([0.2 + 0.05 * s, -0.4 + 0.02 * s, 1.0 + 0.01 * np.sin(s)], 1)
+    return np.concatenate([go, pose, tr], 1)
+
+
+def _markers(hand, x, ms):
+    """Reference marker centres (T, M, 3) from the full model and the capture's own placement code."""
+    with torch.no_grad():
+        T = len(x)
+        out = hand(torch.from_numpy(x[:, :3]), torch.from_numpy(x[:, 3:48]), torch.from_numpy(x[:, 48:]), torch.from_numpy(np.tile(BETAS, (T, 1))))
+    return virtual_markers(out.vertices.numpy(), hand.faces.numpy(), ms)[0], out.vertices.numpy()
+
+
+def _true(ms):
+    return mosh.Placement(ms.face, ms.barycentric, ms.offset)
+
+
+def test_markers_and_jacobian_match_the_model_and_autograd(hand, motion):
+    ms = nominal_marker_set("right", BETAS)
+    shaped = mosh.ShapedHand(hand, BETAS)
+    x = torch.from_numpy(motion[::20].copy())
+    ref, _ = _markers(hand, motion[::20], ms)
+    m, dm, _ = mosh.markers_with_jacobian(shaped, _true(ms), x)
+    np.testing.assert_allclose(m.numpy(), ref, atol=1e-10)
+    auto = torch.autograd.functional.jacobian(lambda z: mosh.marker_positions(shaped, _true(ms), z), x)  # (B, M, 3, B, 51)
+    auto = torch.stack([auto[b, :, :, b] for b in range(len(x))])
+    np.testing.assert_allclose(dm.numpy(), auto.numpy(), atol=1e-8)
+
+
+def test_stage_ii_recovers_poses_from_clean_markers(hand, motion):
+    ms = nominal_marker_set("right", BETAS)
+    shaped = mosh.ShapedHand(hand, BETAS)
+    points, verts = _markers(hand, motion, ms)
+    fit = mosh.fit_frames(shaped, _true(ms), points, names=ms.names)
+    fitted = shaped.skin(torch.from_numpy(fit.x)).numpy()
+    v2v = vertex_to_vertex(fitted, verts)
+    assert v2v.mean() < 1.5 and v2v.max() < 3.0, summary(v2v)
+    assert np.nanmax(fit.rms) < 1e-3
+
+
+def test_stage_ii_is_deterministic_and_handles_missing_markers(hand, motion):
+    ms = nominal_marker_set("right", BETAS)
+    shaped = mosh.ShapedHand(hand, BETAS)
+    points, verts = _markers(hand, motion, ms)
+    rng = np.random.default_rng(1)
+    noisy = points + rng.normal(scale=0.001, size=points.shape)
+    for t in range(len(noisy)):
+        noisy[t, rng.choice(len(ms.names), rng.integers(0, 6), replace=False)] = np.nan
+    a = mosh.fit_frames(shaped, _true(ms), noisy, names=ms.names)
+    b = mosh.fit_frames(shaped, _true(ms), noisy, names=ms.names)
+    assert a.x.tobytes() == b.x.tobytes() and a.rms.tobytes() == b.rms.tobytes()
+    v2v = vertex_to_vertex(shaped.skin(torch.from_numpy(a.x)).numpy(), verts)
+    assert v2v.mean() < 4.0, summary(v2v)
+
+
+def test_stage_i_recovers_placement_from_a_ring_start(hand, motion):
+    ms = nominal_marker_set("right", BETAS)
+    shaped = mosh.ShapedHand(hand, BETAS)
+    points, _ = _markers(hand, motion, ms)
+    rng = np.random.default_rng(2)
+    noisy = points + rng.normal(scale=0.001, size=points.shape)
+    init = mosh.random_ring_placement(hand.faces.numpy(), ms.vertex, ms.offset, np.random.default_rng(3))
+    start = latent_marker_error(mosh.rest_markers(shaped, init), ms.rest)
+    fit = mosh.fit_placement(shaped, noisy, init, names=ms.names, seed=0)
+    err = latent_marker_error(fit.rest, ms.rest)
+    assert len(fit.frames) == 12
+    assert np.median(err) < 4.0 and err.mean() < start.mean(), (summary(start), summary(err))
+    again = mosh.fit_placement(shaped, noisy, init, names=ms.names, seed=0)
+    assert again.rest.tobytes() == fit.rest.tobytes()
+
+
+def test_closest_points_on_mesh_find_surface_points(hand):
+    v, f = hand.v_template.numpy(), hand.faces.numpy()
+    rng = np.random.default_rng(0)
+    faces = rng.choice(len(f), 20, replace=False)
+    bary = rng.dirichlet(np.ones(3), 20)
+    pts = np.einsum("mk,mkc->mc", bary, v[f[faces]])
+    face, b, d = mosh.closest_points_on_mesh(pts, v, f)
+    assert d.max() < 1e-9
+    np.testing.assert_allclose(np.einsum("mk,mkc->mc", b, v[f[face]]), pts, atol=1e-9)
+    assert (b >= -1e-12).all() and np.allclose(b.sum(1), 1)
+
+
+def test_pick_frames_prefers_fully_visible_frames():
+    vis = np.ones((100, 5), bool)
+    vis[::2, 0] = False
+    a = mosh.pick_frames(vis, 12, seed=4)
+    assert len(a) == 12 and vis[a].all() and (np.diff(a) > 0).all()
+    assert (a == mosh.pick_frames(vis, 12, seed=4)).all()
+    assert not (a == mosh.pick_frames(vis, 12, seed=5)).all()
+
+
+def test_fit_hands_stage_writes_tables_that_match_the_truth(tmp_path):
+    from grabdata.capture import generate_session
+    from grabdata.fit.metrics import evaluate
+    from grabdata.pipeline.executors import LocalExecutor
+    from grabdata.pipeline.runner import run_stage
+    from grabdata.store import Store
+    import grabdata.fit.hands_stage  # noqa: F401  (registers fit_hands)
+
+    cap = generate_session(tmp_path / "cap", subjects=1, objects=["mug"], intents=["lift"], seconds=1, seed=0, progress=False)
+    hashes = []
+    for name, workers in (("a", 1), ("b", 2)):  # b: a worker forked from a driver that ran torch
+        store = Store(tmp_path / name)
+        run_stage("ingest", store, {"sources": [str(cap.out / "s1")], "mcap": False}, executor=LocalExecutor(1), progress=False)
+        report = run_stage("fit_hands", store, {"betas_root": str(cap.truth), "seed": 0}, executor=LocalExecutor(workers), progress=False)
+        assert not report.failed, report.failed
+        assert store.validate() == []
+        hashes.append(sorted((a.path, a.hash) for a in store.find(stage="fit_hands")))
+    assert hashes[0] == hashes[1]
+    assert {p.split("/")[0] for p, _ in hashes[0]} == {"body_pose", "marker_placement"}
+    r = evaluate(cap.truth, tmp_path / "a")
+    assert r["stage_i"]["n"] == 42 and r["stage_i"]["median"] < 5.0, r["stage_i"]
+    assert r["stage_ii"]["mean"] < 8.0, r["stage_ii"]

@@ -1,0 +1,131 @@
+"""Benchmark MoSh-style hand fitting on a synthetic capture under GRAB S.8's protocol, beside Table S.1.
+
+Examples::
+
+    python tools/bench/fit.py --json
+    python tools/bench/fit.py --json --seconds 4 --seeds 0,1,2 --objects mug,apple
+
+A synthetic session (1 subject; the capture adds S.8's 1 mm noise and drops
+up to 5 markers per frame, plus camera occlusion) is written to a temporary
+folder and ingested. For each seed and hand: stage I
+(:func:`grabdata.fit.mosh.fit_placement`, 12 frames picked with that seed,
+started from random points in the 1-ring of the true marker vertices, betas
+known) on the subject's pooled frames, then stage II
+(:func:`grabdata.fit.mosh.fit_frames`) on every sequence with the fitted
+placement. Prints one JSON object: stage I latent-marker error and stage II
+vertex-to-vertex error (mm: mean, std, median over markers / frames, all
+seeds and hands), stage II alone (the true placement, first seed), stage I seconds per hand, stage II frames/s per hand on one
+thread, and Table S.1's figures beside them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import torch
+
+from grabdata.capture import generate_session
+from grabdata.fit import mosh
+from grabdata.fit.hands_stage import SIDES, _hand, _points, hand_columns, nominal_marker_set
+from grabdata.fit.metrics import TABLE_S1, latent_marker_error, summary, vertex_to_vertex
+from grabdata.pipeline.executors import LocalExecutor
+from grabdata.pipeline.runner import run_stage
+from grabdata.query import load_markers, sequence_ids
+from grabdata.store import Store
+
+
+def _truth(truth: Path):
+    bp = pd.read_parquet(truth / "body_pose")
+    mp = pd.read_parquet(truth / "marker_placement")
+    for df in (bp, mp):
+        for c in ("model", "subject") + (("sequence",) if "sequence" in df else ()):
+            df[c] = df[c].astype(str)
+    return bp, mp
+
+
+def bench(seconds: float, seeds: list[int], objects: list[str], intents: list[str]) -> dict:
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        cap = generate_session(tmp / "cap", subjects=1, objects=objects, intents=intents, seconds=seconds, seed=0, progress=False)
+        store = Store(tmp / "root")
+        run_stage("ingest", store, {"sources": [str(cap.out / "s1")], "mcap": False}, executor=LocalExecutor(1), progress=False)
+        seqs = {s: load_markers(store.root, s) for s in sequence_ids(store.root)}
+        bp, mp = _truth(cap.truth)
+        e1, e2, e2_true, t1, fps = [], [], [], [], []
+        for seed in seeds:
+            for side in SIDES:
+                model = f"{side}_hand"
+                rows = bp[bp["model"] == model]
+                betas = np.asarray(rows["betas"].iloc[0], np.float64)
+                truth_p = mp[(mp["model"] == model) & (mp["subject"] == "s1")]
+                names = list(truth_p["marker"])
+                nominal = nominal_marker_set(side, betas)
+                assert list(nominal.names) == names, "the capture's marker set changed; update tools/bench/fit.py"
+                shaped = mosh.ShapedHand(_hand(side), betas)
+                pooled = np.concatenate([_points(m, hand_columns(m.labels, "s1", names)[0]) for m in seqs.values()])
+                rng = np.random.default_rng(np.random.SeedSequence([seed, SIDES.index(side), 0x1A]))
+                init = mosh.random_ring_placement(shaped.faces.numpy(), truth_p["vertex"].to_numpy(), truth_p["offset"].to_numpy(np.float64), rng)
+                t = time.perf_counter()
+                pfit = mosh.fit_placement(shaped, pooled, init, names=names, seed=seed)
+                t1.append(time.perf_counter() - t)
+                e1.append(latent_marker_error(pfit.rest, np.stack(truth_p["rest"].to_numpy())))
+                frames, elapsed = 0, 0.0
+                for sid, m in seqs.items():
+                    pts = _points(m, hand_columns(m.labels, "s1", names)[0])
+                    t = time.perf_counter()
+                    fit = mosh.fit_frames(shaped, pfit.placement, pts, names=names)
+                    elapsed += time.perf_counter() - t
+                    frames += len(pts)
+                    tr = rows[rows["sequence"] == sid].sort_values("frame")
+                    x = np.concatenate([np.stack(tr[c].to_numpy()) for c in ("global_orient", "pose", "transl")], 1).astype(np.float64)
+                    with torch.no_grad():
+                        true_v = shaped.skin(torch.from_numpy(x)).numpy()
+                        fit_v = shaped.skin(torch.from_numpy(fit.x)).numpy()
+                    e2.append(vertex_to_vertex(fit_v, true_v))
+                    if seed == seeds[0]:  # stage II alone: the true placement
+                        ref = mosh.Placement(truth_p["face"].to_numpy(np.int64), np.stack(truth_p["barycentric"].to_numpy()).astype(np.float64), truth_p["offset"].to_numpy(np.float64))
+                        with torch.no_grad():
+                            ref_v = shaped.skin(torch.from_numpy(mosh.fit_frames(shaped, ref, pts, names=names).x)).numpy()
+                        e2_true.append(vertex_to_vertex(ref_v, true_v))
+                fps.append(frames / elapsed)
+        return {
+            "stage_i_mm": summary(np.concatenate(e1)),
+            "stage_ii_mm": summary(np.concatenate(e2)),
+            "stage_ii_mm_true_placement": summary(np.concatenate(e2_true)),
+            "stage_i_seconds_per_hand": float(np.median(t1)),
+            "stage_ii_frames_per_second": float(np.median(fps)),
+            "table_s1_mm": TABLE_S1,
+            "protocol": {"seeds": seeds, "seconds": seconds, "objects": objects, "intents": intents, "frames": int(sum(len(m.times) for m in seqs.values())),
+                         "noise": "S.8: 1 mm per-axis Gaussian, up to 5 markers dropped per frame, plus camera occlusion", "stage_i_start": "random points in the 1-ring of the true marker vertices"},
+            "torch_threads": 1,
+            "machine": platform.processor() or platform.machine(),
+        }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--json", action="store_true", help="print the JSON object (default: a short table)")
+    ap.add_argument("--seconds", type=float, default=3.0)
+    ap.add_argument("--seeds", default="0,1,2")
+    ap.add_argument("--objects", default="mug")
+    ap.add_argument("--intents", default="lift")
+    args = ap.parse_args()
+    r = bench(args.seconds, [int(s) for s in args.seeds.split(",")], args.objects.split(","), args.intents.split(","))
+    if args.json:
+        print(json.dumps(r, indent=2))
+        return
+    a, v = TABLE_S1["adapted"], TABLE_S1["vanilla"]
+    for name, s1, s2 in (("grabdata", r["stage_i_mm"], r["stage_ii_mm"]), ("S.1 adapted", a["stage_i"], a["stage_ii"]), ("S.1 vanilla", v["stage_i"], v["stage_ii"])):
+        print(f"{name:<12} stage I {s1['mean']:.2f} ± {s1['std']:.2f} (median {s1['median']:.2f})   stage II {s2['mean']:.2f} ± {s2['std']:.2f} (median {s2['median']:.2f}) mm")
+    print(f"stage I {r['stage_i_seconds_per_hand']:.1f} s per hand; stage II {r['stage_ii_frames_per_second']:.0f} frames/s per hand (1 thread)")
+
+
+if __name__ == "__main__":
+    main()
