@@ -38,11 +38,16 @@ and the sequence's identity; torch runs float64 on one thread; nothing
 depends on the wall clock. The same arguments give byte-identical C3D files
 and truth tables.
 
-The whole-body model (``grabdata.models.body``) is not driven yet: the hands
-and the object are captured without a body (:data:`BODY_MODEL` is False).
-Driving it needs whole-body inverse kinematics (spine bend and arms) that
-puts its wrists on the scripted hand poses; the hand and object truth would
-stay as they are.
+With ``body=True`` (:data:`BODY_MODEL` is the default) each sequence also
+has the whole body (:mod:`grabdata.capture.body`): a
+:class:`~grabdata.models.body.BodyModel` standing behind the table, feet on
+the floor, solved per frame by whole-body IK so that its wrists carry the
+scripted hands (the hand and object truth stay exactly as without it). The
+body adds 45 Vicon-style markers (``s1:LFHD`` … ``s1:RMT1``, 9.5 mm off the
+skin) to the C3D file and the truth, its limbs and torso occlude markers, its
+rows (model ``body``: 63 body + 45 left + 45 right hand values) go into
+``body_pose``, its marker placement (model ``body``) into
+``marker_placement`` and its part labels into ``model_parts``.
 """
 
 from __future__ import annotations
@@ -70,11 +75,13 @@ __all__ = [
     "RATE",
     "TABLE_HEIGHT",
     "DEFAULT_OBJECTS",
+    "BODY_MODEL",
     "Subject",
     "SequenceResult",
     "SessionSummary",
     "make_subject",
     "make_scene",
+    "subject_body_betas",
     "simulate_sequence",
     "generate_session",
 ]
@@ -108,7 +115,9 @@ GRASP_YAW_JITTER = np.deg2rad(35.0)
 GRASP_VARIANTS = 3
 #: Vicon file identity (MANUFACTURER group of every file).
 MANUFACTURER = {"COMPANY": "grabdata", "SOFTWARE": "grabdata.capture", "VERSION_LABEL": __version__}
-#: Whether sequences include the whole-body model: not yet (its arm and spine IK is future work).
+#: Whether sessions include the whole-body model by default (``generate_session(body=...)``,
+#: ``grabdata capture --body``): off, because the body's IK and markers add ~2-3 s per 3 s
+#: sequence on two cores (the 24-sequence demo's capture: ~40 s without, ~115-150 s with).
 BODY_MODEL = False
 #: Stage name of the truth artifacts in the manifest.
 STAGE = "capture"
@@ -300,8 +309,9 @@ class SequenceResult:
     (global_orient (T, 3), hand_pose (T, 45), transl (T, 3))} float64,
     radians / metres. hand_vertices: {side: (T, V, 3) float64 metres}.
     scene: the :class:`~grabdata.capture.motions.Scene`. marker_sets: {side:
-    MarkerSet}. grasps: [(side, quality dict)] of every grasp taken.
-    n_object_markers: K.
+    MarkerSet} (and "body" with the body). grasps: [(side, quality dict)] of
+    every grasp taken. n_object_markers: K. body: the solved
+    :class:`~grabdata.capture.body.BodyFit`, or None without the body.
     """
 
     sequence: str
@@ -320,6 +330,7 @@ class SequenceResult:
     marker_sets: dict
     grasps: list = field(default_factory=list)
     n_object_markers: int = 0
+    body: object = None
 
     @property
     def n_frames(self) -> int:
@@ -370,16 +381,29 @@ def _point_segment(p, a, b):
     return np.linalg.norm(p - (a + t[:, None] * ab), axis=1)
 
 
+@functools.lru_cache(maxsize=16)
+def _body_betas(stature: float, hand_betas: tuple, seed: int) -> np.ndarray:
+    from grabdata.capture.body import body_betas
+
+    return body_betas(stature, np.array(hand_betas), seed)
+
+
+def subject_body_betas(subject: Subject) -> np.ndarray:
+    """(10,) float64 BodyModel betas of a subject: its stature, its hands' size, seeded proportions."""
+    return _body_betas(subject.stature, tuple(subject.betas.tolist()), subject.seed).copy()
+
+
 def simulate_sequence(subject: Subject, obj, intent: str, *, repetition: int = 1, seed: int = 0,
                       seconds: float = DEFAULT_SECONDS, rate: float = RATE,
-                      grasps: _GraspCache | None = None) -> SequenceResult:
+                      grasps: _GraspCache | None = None, body: bool = False) -> SequenceResult:
     """Simulate one sequence (nothing is written): motion, hands, markers, occlusion and noise.
 
     subject: a :class:`Subject`. obj: an ObjectModel resting on z = 0.
     intent: use, pass, lift or offhand. repetition: the file's repetition
     number (it seeds the sequence too). seed: the session seed. seconds,
     rate: length (s) and frame rate (Hz). grasps: the subject's grasp cache
-    (a fresh one when None). Returns a :class:`SequenceResult`.
+    (a fresh one when None). body: also solve and mark the whole body
+    (:mod:`grabdata.capture.body`). Returns a :class:`SequenceResult`.
     """
     rng = _sequence_rng(seed, subject.name, obj.name, intent, repetition)
     scene = make_scene(subject, rng)
@@ -428,6 +452,19 @@ def simulate_sequence(subject: Subject, obj, intent: str, *, repetition: int = 1
         clean.append(pts)
         normals.append(nrm)
         test_object += [True] * len(ms.names)
+    fit = None
+    if body:
+        from grabdata.capture import body as cb
+
+        with _torch_fixed():
+            fit = cb.solve_body(subject_body_betas(subject), motion.wrist, (0.0, scene.shoulders["right"][1]))
+            ms = cb.body_marker_set(fit.betas)
+            pts, nrm = cb.body_marker_points(fit, ms)
+        sets["body"] = ms
+        labels += [f"{subject.name}:{n}" for n in ms.names]
+        clean.append(pts)
+        normals.append(nrm)
+        test_object += [True] * len(ms.names)
     orest = vm.object_marker_rest(obj.markers, obj.marker_normals)
     clean.append(np.einsum("tij,kj->tki", motion.object_R, orest) + motion.object_p[:, None])
     normals.append(np.einsum("tij,kj->tki", motion.object_R, obj.marker_normals))
@@ -447,6 +484,11 @@ def simulate_sequence(subject: Subject, obj, intent: str, *, repetition: int = 1
         bones, r = _capsule_radii(side)
         caps.append(keypoints[side][:, bones])  # (T, B, 2, 3)
         radii.append(r)
+    if fit is not None:
+        with _torch_fixed():
+            c, r = cb.body_capsules(fit)
+        caps.append(c)
+        radii.append(r)
     cameras = camera_positions([0.0, 0.0, 0.0])
     seen = occlusion(clean, normals, cameras, capsules=np.concatenate(caps, axis=1), radii=np.concatenate(radii),
                      object_R=motion.object_R, object_p=motion.object_p, planes=_dop(obj.name),
@@ -460,7 +502,7 @@ def simulate_sequence(subject: Subject, obj, intent: str, *, repetition: int = 1
 
     ident = infer_identity(Path(subject.name) / f"{obj.name}_{intent}_{repetition}.c3d")
     return SequenceResult(ident.sequence, subject.name, obj.name, intent, repetition, labels, clean, noisy, masks,
-                          motion, params, verts, scene, sets, used, len(obj.marker_names))
+                          motion, params, verts, scene, sets, used, len(obj.marker_names), fit)
 
 
 @functools.lru_cache(maxsize=64)
@@ -490,22 +532,40 @@ def _lists(arr: np.ndarray) -> pa.ListArray:
     return pa.ListArray.from_arrays(pa.array(np.arange(0, n * k + 1, k, dtype=np.int32)), pa.array(arr.reshape(-1), pa.float32()))
 
 
+def _ragged(parts: Sequence[np.ndarray]) -> pa.ListArray:
+    """Row blocks (n_k, k_k) of different widths → one list<float32> column, rows in block order."""
+    sizes = np.concatenate([np.full(len(p), p.shape[1], np.int64) for p in parts])
+    offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int32)
+    flat = np.concatenate([np.ascontiguousarray(p, np.float32).reshape(-1) for p in parts])
+    return pa.ListArray.from_arrays(pa.array(offsets), pa.array(flat, pa.float32()))
+
+
 def _body_pose_table(r: SequenceResult, betas: np.ndarray) -> pa.Table:
+    """Both hands' rows (45 pose values), then the body's (63 body + 45 left + 45 right hand values) when it has one."""
     T = r.n_frames
     sides = [s for s in SIDES]
-    go = np.concatenate([r.hand_params[s][0] for s in sides])
-    pose = np.concatenate([r.hand_params[s][1] for s in sides])
-    tr = np.concatenate([r.hand_params[s][2] for s in sides])
-    n = len(sides) * T
+    models = [f"{s}_hand" for s in sides]
+    go = [r.hand_params[s][0] for s in sides]
+    pose = [r.hand_params[s][1] for s in sides]
+    tr = [r.hand_params[s][2] for s in sides]
+    shape = [np.broadcast_to(betas, (T, len(betas)))] * len(sides)
+    if r.body is not None:
+        models.append("body")
+        go.append(r.body.global_orient)
+        pose.append(np.concatenate([r.body.body_pose, r.hand_params["left"][1], r.hand_params["right"][1]], axis=1))
+        tr.append(r.body.transl)
+        shape.append(np.broadcast_to(r.body.betas, (T, len(r.body.betas))))
+    n = len(models) * T
+    lists = (lambda parts: _lists(np.concatenate(parts))) if r.body is None else _ragged
     return pa.table({
         "sequence": _dictionary([r.sequence], np.zeros(n, np.int32)),
-        "frame": np.tile(np.arange(T, dtype=np.int32), len(sides)),
-        "time": np.tile(r.motion.times, len(sides)),
-        "model": _dictionary([f"{s}_hand" for s in sides], np.repeat(np.arange(len(sides), dtype=np.int32), T)),
-        "global_orient": _fixed(go, 3),
-        "pose": _lists(pose),
-        "transl": _fixed(tr, 3),
-        "betas": _lists(np.broadcast_to(betas, (n, len(betas)))),
+        "frame": np.tile(np.arange(T, dtype=np.int32), len(models)),
+        "time": np.tile(r.motion.times, len(models)),
+        "model": _dictionary(models, np.repeat(np.arange(len(models), dtype=np.int32), T)),
+        "global_orient": _fixed(np.concatenate(go), 3),
+        "pose": lists(pose),
+        "transl": _fixed(np.concatenate(tr), 3),
+        "betas": lists(shape),
         "residual": np.full(n, np.nan, np.float32),
         "flag": _dictionary(["truth"], np.zeros(n, np.int32)),
     })
@@ -560,8 +620,7 @@ def _markers_table(r: SequenceResult) -> pa.Table:
 
 def _placement_table(sets: dict) -> pa.Table:
     rows = {k: [] for k in ("model", "marker", "vertex", "face", "bary", "offset", "rest")}
-    for side in SIDES:
-        ms = sets[side]
+    for ms in sets.values():
         M = len(ms.names)
         rows["model"] += [ms.model] * M
         rows["marker"] += list(ms.names)
@@ -584,7 +643,7 @@ def _placement_table(sets: dict) -> pa.Table:
     })
 
 
-def _parts_table() -> pa.Table:
+def _parts_table(body: bool = False) -> pa.Table:
     from grabdata.models.parts import CONTACT_NAMES
 
     models, parts = [], []
@@ -592,12 +651,18 @@ def _parts_table() -> pa.Table:
         labels = _hand_model(side).part_labels.numpy()
         models.append(np.full(len(labels), SIDES.index(side), np.int32))
         parts.append(labels)
+    if body:
+        from grabdata.capture.body import body_model
+
+        labels = body_model().part_labels.numpy()
+        models.append(np.full(len(labels), len(SIDES), np.int32))
+        parts.append(labels)
     parts = np.concatenate(parts)
     names = sorted({CONTACT_NAMES[p] for p in parts})
     order = {n: i for i, n in enumerate(names)}
     vertex = np.concatenate([np.arange(len(m), dtype=np.int32) for m in models])
     return pa.table({
-        "model": _dictionary([f"{s}_hand" for s in SIDES], np.concatenate(models)),
+        "model": _dictionary([f"{s}_hand" for s in SIDES] + (["body"] if body else []), np.concatenate(models)),
         "vertex": vertex,
         "part": parts.astype(np.int16),
         "part_name": _dictionary(names, np.array([order[CONTACT_NAMES[p]] for p in parts], np.int32)),
@@ -708,7 +773,8 @@ def _check_args(subjects, objects, intents, seconds, repetitions) -> tuple[list[
 
 def generate_session(out: str | Path, *, subjects: int = 2, objects: Sequence[str] = DEFAULT_OBJECTS,
                      intents: Sequence[str] = INTENTS, seconds: float = DEFAULT_SECONDS, seed: int = 0,
-                     repetitions: int = 1, progress: bool = True, workers: int | None = None) -> SessionSummary:
+                     repetitions: int = 1, progress: bool = True, workers: int | None = None,
+                     body: bool | None = None) -> SessionSummary:
     """Write a synthetic capture session into ``out`` and return what was written.
 
     subjects: how many (``s1`` … ``sN``, shapes from ``seed``). objects:
@@ -717,7 +783,8 @@ def generate_session(out: str | Path, *, subjects: int = 2, objects: Sequence[st
     repetitions: sequences per subject × object × intent. progress: show a
     rich progress bar on stderr. workers: processes that synthesise the
     grasps (default: up to 4, one per core; the result does not depend on
-    it). Bad arguments raise
+    it). body: include the whole body (default :data:`BODY_MODEL`; see the
+    module docstring). Bad arguments raise
     :class:`~grabdata.errors.InputError`.
     """
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
@@ -730,6 +797,9 @@ def generate_session(out: str | Path, *, subjects: int = 2, objects: Sequence[st
     out.mkdir(parents=True, exist_ok=True)
     config = {"subjects": int(subjects), "objects": objects, "intents": intents, "seconds": float(seconds),
               "seed": int(seed), "repetitions": int(repetitions), "rate": RATE, "grabdata": __version__}
+    body = BODY_MODEL if body is None else bool(body)
+    if body:
+        config["body"] = True
     writer = _TruthWriter(out / "truth", hash_config(config))
     people = [make_subject(int(np.random.SeedSequence([int(seed), k]).generate_state(1)[0]), f"s{k + 1}") for k in range(subjects)]
     plan = [(p, o, i, r) for p in people for o in objects for i in intents for r in range(1, repetitions + 1)]
@@ -739,19 +809,24 @@ def generate_session(out: str | Path, *, subjects: int = 2, objects: Sequence[st
                                         disable=not progress, transient=False) as bar:
         writer.store.clear_staging()
         task = bar.add_task("capture", total=len(plan) + len(people) + 1, last="")
-        writer.commit("model_parts", [("model_parts/model_parts.parquet", "model_parts", _parts_table())])
+        writer.commit("model_parts", [("model_parts/model_parts.parquet", "model_parts", _parts_table(body))])
         bar.update(task, advance=1, last="model parts")
         caches = {p.name: _GraspCache(p) for p in people}
         _precompute_grasps(_session_grasps(people, objects, intents, seconds),
                            workers if workers is not None else min(4, os.cpu_count() or 1))
         for person in people:
             sets = {s: _marker_set(s, tuple(person.betas.tolist())) for s in SIDES}
+            if body:
+                from grabdata.capture.body import body_marker_set
+
+                sets["body"] = body_marker_set(subject_body_betas(person))
             writer.commit(f"placement:{person.name}",
                           [(f"marker_placement/subject={person.name}/{person.name}.parquet", "marker_placement", _placement_table(sets))])
             bar.update(task, advance=1, last=f"{person.name} markers")
         for person, name, intent, rep in plan:
             obj = get_object(name)
-            r = simulate_sequence(person, obj, intent, repetition=rep, seed=seed, seconds=seconds, grasps=caches[person.name])
+            r = simulate_sequence(person, obj, intent, repetition=rep, seed=seed, seconds=seconds, grasps=caches[person.name],
+                                  body=body)
             path = out / person.name / f"{name}_{intent}_{rep}.c3d"
             path.parent.mkdir(parents=True, exist_ok=True)
             write_c3d_file(path, r)
@@ -782,4 +857,10 @@ def _describe(r: SequenceResult, path: Path) -> dict:
         "occluded": round(float(r.noisy.occluded.mean()), 4),
         "dropped_per_frame_max": int(r.noisy.dropped.sum(axis=1).max()),
         "grasps": [{"side": s, **q} for s, q in r.grasps],
+        **({} if r.body is None else {"body": {
+            "wrist_error_max": [round(float(e), 5) for e in r.body.wrist_error.max(0)],  # metres, left / right
+            "wrist_error_mean": [round(float(e), 5) for e in r.body.wrist_error.mean(0)],
+            "wrist_rotation_error_max": [round(float(e), 5) for e in r.body.rotation_error.max(0)],  # radians
+            "foot_drift_max": round(float(r.body.foot_error.max()), 5),  # metres
+        }}),
     }
