@@ -45,6 +45,18 @@ rotating the basis by ``R.T`` (``|b - R x| = |R.T b - x|``), so
 :class:`BPSCache` builds each object's tree once and answers every rotation
 with one query of the inversely rotated basis.
 
+Distance field (``FieldBPS``, the fast path for catalog objects)
+-----------------------------------------------------------------
+:class:`FieldBPS` measures the distance to the object's *surface* (the
+mesh, as S.9.1 words it) rather than to 10,000 samples: per object, a
+:class:`DistanceField` (an adaptive octree of signed distances over the
+whole basis ball, 8 mm cells far away down to 1 mm at creases and curved
+parts) is built once, and each rotation is 4096 trilinear lookups of the
+inversely rotated basis, batched over rotations. Errors against the exact
+surface distance: mean ~0.08 mm, max < 0.5 mm measured on the mug, apple and
+stanford bunny (the sample encoding sits above the surface distance by the
+sampling gap: 0.13 mm mean, up to ~3 mm on the mug).
+
 Units: metres everywhere. Rotations are (3, 3) matrices acting on column
 vectors (``x' = R @ x``), as in :mod:`grabdata.models.lbs`.
 """
@@ -52,6 +64,7 @@ vectors (``x' = R @ x``), as in :mod:`grabdata.models.lbs`.
 from __future__ import annotations
 
 import hashlib
+import math
 import os
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -66,6 +79,8 @@ __all__ = [
     "SAMPLINGS",
     "BPSCache",
     "BPSEncoding",
+    "DistanceField",
+    "FieldBPS",
     "encode",
     "make_basis",
     "object_points",
@@ -356,3 +371,273 @@ class BPSCache:
         """Forget the in-memory encodings and trees (files on disk stay)."""
         self._objects.clear()
         self._enc.clear()
+
+
+# ---------------------------------------------------------------- distance field
+#: Coarsest spacing of :class:`DistanceField`, metres (the dense level over the basis ball).
+FIELD_SPACING = 0.008
+#: Levels of :class:`DistanceField`: spacings FIELD_SPACING / 2**k, k < FIELD_LEVELS (8, 4, 2, 1 mm).
+FIELD_LEVELS = 4
+#: Estimated trilinear error (metres) above which a cell away from the surface is refined.
+FIELD_TOL = 5e-4
+#: Margin, metres, of the field's cube beyond the basis radius.
+FIELD_MARGIN = 0.001
+# the 8 corners of a cell, x fastest: (8, 3)
+_CELL_CORNERS = np.array([[dx, dy, dz] for dz in (0, 1) for dy in (0, 1) for dx in (0, 1)], dtype=np.int64)
+# points looked up at once (float32 temporaries stay in cache)
+_FIELD_CHUNK = 1 << 15
+
+
+def _trilinear_coefficients(v: np.ndarray) -> np.ndarray:
+    """(M, 8) corner values (x fastest) -> (M, 8) coefficients of
+    c0 + c1 x + c2 y + c3 z + c4 xy + c5 xz + c6 yz + c7 xyz on the unit cell."""
+    v000, v100, v010, v110, v001, v101, v011, v111 = v.T
+    return np.stack([
+        v000, v100 - v000, v010 - v000, v001 - v000,
+        v110 - v100 - v010 + v000, v101 - v100 - v001 + v000, v011 - v010 - v001 + v000,
+        v111 - v110 - v101 - v011 + v100 + v010 + v001 - v000,
+    ], axis=1)
+
+
+def _eval_cells(C: np.ndarray, x: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """Trilinear polynomial rows C (m, 8) at local coordinates x, y, z (m,) in [0, 1)."""
+    c = C.T
+    return c[0] + x * (c[1] + y * (c[4] + z * c[7]) + z * c[5]) + y * (c[2] + z * c[6]) + z * c[3]
+
+
+class DistanceField:
+    """Unsigned distance to a triangle surface on an adaptive grid over a ball: fast, batched lookups.
+
+    The field lives in the *centred* frame (object frame minus ``centre``)
+    and covers the cube of side ``2 (radius + FIELD_MARGIN)`` about the
+    origin, so any rotation of a basis in the ball of ``radius`` stays inside.
+    Levels k = 0 .. levels-1 have spacing ``spacing / 2**k``; level 0 is dense
+    over the cells that meet the ball, and a cell is split into its 8
+    children at the next level when
+
+    * a corner lies on the surface (its gradient is undefined), or
+    * its estimated trilinear error ``h * spread(g) / 4`` exceeds ``tol``,
+      where ``g`` are the signed-distance gradients at the corners (unit,
+      outward from the closest surface point) (``spread``: twice the largest deviation from their mean):
+      curved level sets (~1/d far away) and creases of the medial axis (the
+      middle of a cavity, between a handle and the body) are caught.
+
+    Nodes hold the *signed* distance (smooth across the surface, so flat
+    walls need no refinement there) and a lookup returns the absolute value of
+    its interpolation. Node values come from
+    :func:`grabdata.objects.sdf` (the nearest ``GRID_CANDIDATES`` faces:
+    exact near the surface, and equal to the exact distance on the catalog
+    far from it as measured; see the tests). A point's value is the trilinear
+    interpolation in the finest cell that holds it. In the finest cells the
+    error is at most ``h sqrt(3) / 2`` (1-Lipschitz bound; 0.87 mm for 1 mm);
+    elsewhere about ``tol`` or less (the estimate is conservative). Deterministic: same mesh and
+    parameters, same bytes.
+    """
+
+    def __init__(self, radius: float, spacing: float, n0: int, levels: list):
+        self.radius, self.spacing, self.n0 = float(radius), float(spacing), int(n0)
+        self.lo = -0.5 * self.n0 * self.spacing  # the cube is [lo, -lo]^3
+        # level 0: dense (n0^3, 8) coefficients and refine flags; level k > 0: sorted cell keys too
+        self.levels = levels
+
+    @classmethod
+    def build(cls, vertices: np.ndarray, faces: np.ndarray, centre, radius: float = BPS_RADIUS,
+              spacing: float = FIELD_SPACING, levels: int = FIELD_LEVELS, tol: float = FIELD_TOL) -> "DistanceField":
+        """Fill the field of a mesh (vertices (V, 3) metres, faces (F, 3)) centred on ``centre`` (3,) metres."""
+        from grabdata.objects import sdf as _sdf
+
+        if not (radius > 0 and spacing > 0 and tol > 0) or int(levels) < 1:
+            raise ValueError(f"need radius, spacing, tol > 0 (metres) and levels >= 1, got {radius}, {spacing}, {tol}, {levels}")
+        ix = _sdf._mesh_index(vertices, faces)
+        centre = np.asarray(centre, dtype=np.float64).reshape(3)
+        n0 = int(math.ceil(2 * (radius + FIELD_MARGIN) / spacing))
+        lo = -0.5 * n0 * spacing
+
+        def dist_dir(p: np.ndarray):
+            q = p + centre
+            parts = [_sdf._closest(ix, q[s:s + _sdf.POINT_CHUNK], 0.0) for s in range(0, len(q), _sdf.POINT_CHUNK)]
+            d = np.concatenate([c.distance for c in parts]) if parts else np.zeros(0)
+            cp = np.concatenate([c.points for c in parts]) if parts else np.zeros((0, 3))
+            cl = _sdf.ClosestPoints(*(np.concatenate(x) for x in zip(*parts)))
+            sign = np.where(((q - cl.points) * _sdf._pseudo_normals(ix, cl)).sum(1) < 0, -1.0, 1.0)
+            # signed distance and its gradient (the outward direction, continuous across the surface)
+            g = np.divide(q - cp, (sign * d)[:, None], out=np.zeros_like(q), where=d[:, None] > 0)
+            return sign * d, g
+
+        # level-0 cells meeting the ball
+        ijk = np.stack(np.meshgrid(*(np.arange(n0),) * 3, indexing="ij"), -1).reshape(-1, 3)[:, ::-1]  # x fastest
+        near = np.clip(0.0, lo + spacing * ijk, lo + spacing * (ijk + 1))
+        cells = ijk[np.linalg.norm(near, axis=1) <= radius + 1e-5]
+        out = []
+        prev = (np.zeros(0, np.int64), np.zeros(0), np.zeros((0, 3)))  # the parent level's node keys, values, gradients
+        for k in range(int(levels)):
+            h = spacing / 2**k
+            nc = n0 * 2**k
+            corners = (cells[:, None, :] + _CELL_CORNERS[None]).reshape(-1, 3)
+            nkey = corners[:, 0] + (nc + 1) * (corners[:, 1] + (nc + 1) * corners[:, 2])
+            uk, inv = np.unique(nkey, return_inverse=True)
+            un = np.stack([uk % (nc + 1), (uk // (nc + 1)) % (nc + 1), uk // (nc + 1) ** 2], 1)
+            d, g = np.empty(len(uk)), np.empty((len(uk), 3))
+            old = np.zeros(len(uk), dtype=bool)
+            if k:  # nodes of the parent lattice keep their values
+                even = (un % 2 == 0).all(1)
+                pk = un[even] // 2
+                pk = pk[:, 0] + (nc // 2 + 1) * (pk[:, 1] + (nc // 2 + 1) * pk[:, 2])
+                at = np.minimum(np.searchsorted(prev[0], pk), len(prev[0]) - 1)
+                hit = prev[0][at] == pk
+                w = np.flatnonzero(even)[hit]
+                old[w] = True
+                d[w], g[w] = prev[1][at[hit]], prev[2][at[hit]]
+            d[~old], g[~old] = dist_dir(lo + h * un[~old])
+            prev = (uk, d, g)
+            dv, gv = d[inv].reshape(-1, 8), g[inv].reshape(-1, 8, 3)
+            spread = 2 * np.linalg.norm(gv - gv.mean(1, keepdims=True), axis=2).max(1)
+            split = (np.abs(dv).min(1) <= 1e-9) | (h * spread / 4 > tol)
+            if k == int(levels) - 1:
+                split[:] = False
+            coef = _trilinear_coefficients(dv).astype(np.float32)
+            # children of the split cells: 8 in a row, octant dx + 2 dy + 4 dz, in the order of their parents
+            child = np.where(split, 8 * (np.cumsum(split) - 1), -1).astype(np.int32)
+            if k == 0:  # dense over the cube, indexed by x + n0 (y + n0 z)
+                ckey = cells[:, 0] + n0 * (cells[:, 1] + n0 * cells[:, 2])
+                C = np.zeros((n0**3, 8), dtype=np.float32)
+                B = np.full(n0**3, -1, dtype=np.int32)
+                C[ckey], B[ckey] = coef, child
+                out.append((C, B))
+            else:
+                out.append((np.ascontiguousarray(coef), child))
+            cells = (2 * cells[split][:, None, :] + _CELL_CORNERS[None]).reshape(-1, 3)
+            if not len(cells):
+                break
+        return cls(radius, spacing, n0, out)
+
+    @property
+    def num_cells(self) -> tuple[int, ...]:
+        """Cells stored per level (level 0: those meeting the ball)."""
+        return (int(np.count_nonzero(self.levels[0][0].any(1))),) + tuple(len(C) for C, _ in self.levels[1:])
+
+    def query_grid_units(self, x: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """Field at points given in level-0 cell units (``(p - lo) / spacing``), float32 (n,) each.
+
+        Level 0 is one gather per point; a point in a split cell then walks
+        down the octree, one gather per level (its octant is the parity of
+        its cell index there), and takes the value of its finest cell.
+        """
+        n0 = self.n0
+        ix, iy, iz = x.astype(np.int32), y.astype(np.int32), z.astype(np.int32)  # floor: all positive
+        cid = ix + n0 * (iy + n0 * iz)
+        C0, B0 = self.levels[0]
+        out = _eval_cells(C0[cid], x - ix, y - iy, z - iz)
+        pos = B0[cid]
+        idx = np.flatnonzero(pos >= 0)
+        pos = pos[idx]
+        for k in range(1, len(self.levels)):
+            if not len(idx):
+                break
+            C, B = self.levels[k]
+            f = np.float32(2**k)
+            xs, ys, zs = x[idx] * f, y[idx] * f, z[idx] * f
+            jx, jy, jz = xs.astype(np.int32), ys.astype(np.int32), zs.astype(np.int32)
+            pos = pos + ((jx & 1) | ((jy & 1) << 1) | ((jz & 1) << 2))
+            out[idx] = _eval_cells(C[pos], xs - jx, ys - jy, zs - jz)
+            nxt = B[pos]
+            keep = nxt >= 0
+            idx, pos = idx[keep], nxt[keep]
+        return np.abs(out, out=out)
+
+    def query(self, points: np.ndarray) -> np.ndarray:
+        """Distance (metres, float64) at (n, 3) points of the centred frame, each within the ball."""
+        p = np.asarray(points, dtype=np.float64)
+        if p.ndim != 2 or p.shape[1] != 3:
+            raise ValueError(f"points must be (n, 3) metres, got {p.shape}")
+        if len(p) and not np.linalg.norm(p, axis=1).max() <= self.radius * (1 + 1e-6):
+            raise ValueError(f"points must lie in the field's ball of radius {self.radius} m")
+        u = ((p - self.lo) / self.spacing).astype(np.float32)
+        return self.query_grid_units(*(np.ascontiguousarray(u[:, k]) for k in range(3))).astype(np.float64)
+
+
+class FieldBPS:
+    """BPS encodings of catalog objects in any rotation from a per-object distance field.
+
+    The default way to encode catalog objects for GrabNet: each object's
+    :class:`DistanceField` (the unsigned distance to its *surface*, centred
+    on its volume centroid, over the whole basis ball) is built once, on
+    first use (~1-4 s per catalog object on one core), and then an encoding
+    for rotation ``R`` is the field at the inversely rotated basis ``R.T b``
+    (``|b - R x| = |R.T b - x|``): 4096 trilinear lookups, batched over all
+    rotations at once, thousands of encodings per second.
+
+    Definition: ``dists[t, i]`` is the distance from basis point ``b_i`` to
+    the object's *surface* (the mesh, as S.9.1 words it: "the distances from
+    the basis points to our object meshes"), not to the nearest of
+    :data:`N_SURFACE_POINTS` samples as :class:`BPSCache` computes; the sample
+    distance is larger by up to the sampling gap (~0.5 mm on the catalog).
+    Against the exact surface distance (measured over random rotations of the
+    mug, apple and stanford bunny): mean error 0.07-0.09 mm, 99th percentile
+    ~0.2 mm, max 0.38-0.46 mm, always below 1 mm (``tests/test_bps.py``
+    asserts it, ``tools/bench/grabnet.py`` reports it). On the mug the
+    10,000-sample encoding is 0.13 mm larger on average, up to ~3 mm.
+
+    basis: (N, 3) metres inside the ball of ``radius`` (default
+        :func:`make_basis` with seed 0). spacing, levels, tol: the field's
+        coarsest spacing, number of halvings and refinement tolerance
+        (metres; see :class:`DistanceField`). dtype: of the returned
+        distances. mesh_fn: name -> (vertices, faces, centre), metres
+        (default: the catalog object and its volume centroid).
+    """
+
+    def __init__(self, basis: np.ndarray | None = None, radius: float = BPS_RADIUS, spacing: float = FIELD_SPACING,
+                 levels: int = FIELD_LEVELS, tol: float = FIELD_TOL, dtype=np.float64, mesh_fn=None):
+        self.basis = _as_basis(make_basis(radius=radius) if basis is None else basis)
+        if not np.linalg.norm(self.basis, axis=1).max() <= radius * (1 + 1e-9):
+            raise ValueError(f"basis points must lie in the ball of radius {radius} m the field covers")
+        self.radius, self.spacing, self.levels, self.tol = float(radius), float(spacing), int(levels), float(tol)
+        self.dtype = np.dtype(dtype)
+        self._mesh_fn = mesh_fn or _catalog_mesh
+        self._fields: dict[str, DistanceField] = {}
+
+    def field(self, name: str) -> DistanceField:
+        """The object's :class:`DistanceField`, built on first use."""
+        if name not in self._fields:
+            v, f, c = self._mesh_fn(name)
+            self._fields[name] = DistanceField.build(v, f, c, radius=self.radius, spacing=self.spacing,
+                                                     levels=self.levels, tol=self.tol)
+        return self._fields[name]
+
+    def encode(self, name: str, rotations: np.ndarray | None = None) -> np.ndarray:
+        """BPS distances of object ``name`` rotated about its centroid.
+
+        rotations: (T, 3, 3) or (3, 3) rotation matrices (column vectors,
+            ``x' = R @ x``; orthonormal within 1e-6), or None for the object's
+            own frame. Returns (T, N) metres in ``dtype``.
+        """
+        fld = self.field(name)
+        R = np.eye(3)[None] if rotations is None else np.asarray(rotations, dtype=np.float64)
+        if R.ndim == 2:
+            R = R[None]
+        if R.ndim != 3 or R.shape[1:] != (3, 3):
+            raise ValueError(f"rotations must be (T, 3, 3) or (3, 3) matrices, got shape {R.shape}")
+        if len(R) and not np.abs(R.transpose(0, 2, 1) @ R - np.eye(3)).max() <= 1e-6:
+            raise ValueError("rotations must be orthonormal (R.T @ R = I within 1e-6)")
+        N = len(self.basis)
+        out = np.empty((len(R), N), dtype=self.dtype)
+        bs = self.basis.T / fld.spacing  # (3, N), level-0 cell units
+        off = -fld.lo / fld.spacing
+        step = max(1, _FIELD_CHUNK // N)
+        for s in range(0, len(R), step):
+            r = R[s:s + step]
+            # component k of R.T b for every basis point: sum_j R[j, k] b_j
+            xyz = [(r[:, :, k] @ bs + off).astype(np.float32).ravel() for k in range(3)]
+            out[s:s + step] = fld.query_grid_units(*xyz).reshape(len(r), N)
+        return out
+
+    def clear(self) -> None:
+        """Forget the built fields."""
+        self._fields.clear()
+
+
+def _catalog_mesh(name: str):
+    from grabdata.objects import get_object
+
+    obj = get_object(name)
+    return obj.vertices, obj.faces, obj.centroid
