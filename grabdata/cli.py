@@ -76,6 +76,32 @@ def _print_report(report) -> None:
         console.print(f"  [red]failed[/red] {key}: {err}", highlight=False)
 
 
+def _run_stages(root: Path, config: dict, executor: str, workers: int | None, address: str | None) -> list:
+    """Run a pipeline config (a dict) over ``root`` on the chosen executor; print each stage's report.
+
+    Exits 2 when a unit failed on bad input, after the others were committed.
+    """
+    from grabdata.pipeline.executors import make_executor
+    from grabdata.pipeline.runner import run_pipeline
+
+    try:
+        ex = make_executor(executor, workers=workers, address=address)
+        try:
+            reports = run_pipeline(config, root, executor=ex)
+        finally:
+            ex.close()
+    except GrabdataError as exc:
+        raise _fail(exc) from None
+    for report in reports:
+        _print_report(report)
+    return reports
+
+
+def _exit_if_failed(reports) -> None:
+    if any(r.failed for r in reports):
+        raise typer.Exit(EXIT_INPUT)
+
+
 @app.command()
 def ingest(
     sources: Annotated[list[Path], typer.Argument(help="C3D files or folders (searched recursively).")],
@@ -90,25 +116,12 @@ def ingest(
     json_out: Annotated[Optional[Path], typer.Option("--json", help="Write the run report as JSON here.")] = None,
 ) -> None:
     """Ingest C3D files into ROOT: markers and sequences as Parquet, one MCAP per sequence."""
-    from grabdata.pipeline.executors import make_executor
-    from grabdata.pipeline.runner import run_stage
-    from grabdata.store import Store
-
     params = {"sources": [str(s) for s in sources], "subject": subject, "object": object, "intent": intent, "mcap": mcap}
     params = {k: v for k, v in params.items() if v is not None}
-    try:
-        ex = make_executor(executor, workers=workers, address=address)
-        try:
-            report = run_stage("ingest", Store(root), params, executor=ex)
-        finally:
-            ex.close()
-    except GrabdataError as exc:
-        raise _fail(exc) from None
-    _print_report(report)
+    reports = _run_stages(root, {"pipeline": {"stages": ["ingest"]}, "ingest": params}, executor, workers, address)
     if json_out:
-        json_out.write_text(json.dumps(report.to_json(), indent=2) + "\n")
-    if report.failed:
-        raise typer.Exit(EXIT_INPUT)
+        json_out.write_text(json.dumps(reports[0].to_json(), indent=2) + "\n")
+    _exit_if_failed(reports)
 
 
 @app.command()
@@ -120,21 +133,13 @@ def run(
     workers: WorkersOpt = None,
 ) -> None:
     """Run every stage of a pipeline config over ROOT, skipping units whose inputs and config are unchanged."""
-    from grabdata.pipeline.executors import make_executor
-    from grabdata.pipeline.runner import run_pipeline
+    from grabdata.pipeline.runner import load_config
 
     try:
-        ex = make_executor(executor, workers=workers, address=address)
-        try:
-            reports = run_pipeline(config, root, executor=ex)
-        finally:
-            ex.close()
+        loaded = load_config(config)
     except GrabdataError as exc:
         raise _fail(exc) from None
-    for r in reports:
-        _print_report(r)
-    if any(r.failed for r in reports):
-        raise typer.Exit(EXIT_INPUT)
+    _exit_if_failed(_run_stages(root, loaded, executor, workers, address))
 
 
 @app.command()
@@ -208,23 +213,11 @@ def fit(
     workers: WorkersOpt = None,
 ) -> None:
     """Fit every sequence of ROOT: objects' rigid poses (object_pose), hands by MoSh-style stage I + II (body_pose, marker_placement)."""
-    from grabdata.pipeline.executors import make_executor
-    from grabdata.pipeline.runner import run_stage
-    from grabdata.store import Store
-
     if not root.is_dir():
         raise _fail(InputError(f"{root}: no such folder; ingest C3D files into it first (grabdata ingest FILES --root {root})"))
     hands = {"seed": seed, "init": init, **({"betas_root": str(betas_root)} if betas_root else {})}
-    try:
-        ex = make_executor(executor, workers=workers, address=address)
-        try:
-            reports = [run_stage("fit_objects", Store(root), {}, executor=ex), run_stage("fit_hands", Store(root), hands, executor=ex)]
-        finally:
-            ex.close()
-    except GrabdataError as exc:
-        raise _fail(exc) from None
-    for report in reports:
-        _print_report(report)
+    config = {"pipeline": {"stages": ["fit_objects", "fit_hands"]}, "fit_objects": {}, "fit_hands": hands}
+    _exit_if_failed(_run_stages(root, config, executor, workers, address))
 
 
 eval_app = typer.Typer(help="Evaluate a stage's output against ground truth.", no_args_is_help=True)
@@ -263,22 +256,10 @@ def contact(
     workers: WorkersOpt = None,
 ) -> None:
     """Annotate per-vertex hand–object contact, part labels and penetration for every sequence of ROOT."""
-    from grabdata.pipeline.executors import make_executor
-    from grabdata.pipeline.runner import run_stage
-    from grabdata.store import Store
-
     if not root.is_dir():
         raise _fail(InputError(f"{root}: no such folder"))
-    params = {"exact": exact, "contact_distance": contact_distance}
-    try:
-        ex = make_executor(executor, workers=workers, address=address)
-        try:
-            report = run_stage("contact", Store(root), params, executor=ex)
-        finally:
-            ex.close()
-    except GrabdataError as exc:
-        raise _fail(exc) from None
-    _print_report(report)
+    config = {"pipeline": {"stages": ["contact"]}, "contact": {"exact": exact, "contact_distance": contact_distance}}
+    _exit_if_failed(_run_stages(root, config, executor, workers, address))
 
 
 @app.command()
