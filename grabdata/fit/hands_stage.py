@@ -200,6 +200,13 @@ def _nearest_vertex(shaped: mosh.ShapedHand, placement: mosh.Placement) -> np.nd
     return corners[np.arange(len(corners)), np.argmax(placement.barycentric, axis=1)].astype(np.int64)
 
 
+# Stage I depends only on the subject's pooled markers and the parameters, so every unit of a
+# subject gets the same placement: a worker computes it once and reuses it for the subject's
+# other sequences (keyed by the hash of all the subject's marker files; deterministic, so a
+# cached result is byte-identical to a recomputed one).
+_STAGE_I: dict[tuple, "mosh.PlacementFit"] = {}
+
+
 def run_fit_hands(unit: WorkUnit, staging: Path, params: Mapping[str, Any]) -> tuple[list[Artifact], list[str]]:
     # one torch thread from the first op: deterministic, and safe in a worker forked
     # from a driver whose OpenMP pool is already running
@@ -213,7 +220,13 @@ def _run(unit: WorkUnit, staging: Path, params: Mapping[str, Any]) -> tuple[list
     seed = int(params.get("seed", DEFAULT_SEED))
     n_frames = int(params.get("stage_i_frames", 12))
     m = load_markers(root, unit.key)
-    others = {s: (m if s == unit.key else load_markers(root, s)) for s in unit.payload["sequences"]}
+    others: dict = {}
+
+    def subject_markers() -> dict:  # every sequence of the subject, loaded on a stage-I cache miss only
+        if not others:
+            others.update({s: (m if s == unit.key else load_markers(root, s)) for s in unit.payload["sequences"]})
+        return others
+
     notes: list[str] = []
     frame_fits, place_fits = {}, {}
     seen_unknown: list[set] = []
@@ -228,13 +241,18 @@ def _run(unit: WorkUnit, staging: Path, params: Mapping[str, Any]) -> tuple[list
             notes.append(f"{model}: fewer than 3 of its markers in {unit.key}; no fit")
             continue
         shaped = mosh.ShapedHand(_hand(side), betas)
-        pooled = np.concatenate([_points(s, hand_columns(s.labels, subject, names)[0]) for s in others.values()])
-        if params.get("init", "ring") == "nominal":
-            init = mosh.Placement(nominal.face, nominal.barycentric, nominal.offset)
-        else:
-            rng = np.random.default_rng(np.random.SeedSequence([seed, SIDES.index(side), 0x1A]))
-            init = mosh.random_ring_placement(shaped.faces.numpy(), nominal.vertex, nominal.offset, rng)
-        pfit = mosh.fit_placement(shaped, pooled, init, names=names, n_frames=n_frames, seed=seed)
+        init_kind = params.get("init", "ring")
+        key = (str(root), subject, side, unit.inputs["subject_markers"], seed, n_frames, init_kind, betas.tobytes())
+        pfit = _STAGE_I.get(key)
+        if pfit is None:
+            pooled = np.concatenate([_points(s, hand_columns(s.labels, subject, names)[0]) for s in subject_markers().values()])
+            if init_kind == "nominal":
+                init = mosh.Placement(nominal.face, nominal.barycentric, nominal.offset)
+            else:
+                rng = np.random.default_rng(np.random.SeedSequence([seed, SIDES.index(side), 0x1A]))
+                init = mosh.random_ring_placement(shaped.faces.numpy(), nominal.vertex, nominal.offset, rng)
+            pfit = mosh.fit_placement(shaped, pooled, init, names=names, n_frames=n_frames, seed=seed)
+            _STAGE_I[key] = pfit
         ffit = mosh.fit_frames(shaped, pfit.placement, _points(m, cols), names=names)
         frame_fits[model] = (ffit, betas)
         place_fits[model] = (names, pfit, _nearest_vertex(shaped, pfit.placement))
