@@ -33,12 +33,13 @@ the optimisation runs under ``torch.use_deterministic_algorithms(True)`` with
 
 from __future__ import annotations
 
-import contextlib
 import math
 from dataclasses import dataclass
 
 import numpy as np
 import torch
+
+from grabdata.determinism import torch_fixed
 
 from grabdata.models.hand import NUM_BETAS, HandModel
 from grabdata.models.lbs import matrix_to_axis_angle
@@ -338,19 +339,6 @@ def _grasp_sdf(obj):
     return object_sdf(obj, GRASP_SDF_LEVELS_THIN if getattr(obj, "thin_walled", False) else GRASP_SDF_LEVELS)
 
 
-@contextlib.contextmanager
-def _deterministic_torch():
-    threads = torch.get_num_threads()
-    was = torch.are_deterministic_algorithms_enabled()
-    torch.set_num_threads(TORCH_THREADS)
-    torch.use_deterministic_algorithms(True)
-    try:
-        yield
-    finally:
-        torch.use_deterministic_algorithms(was)
-        torch.set_num_threads(threads)
-
-
 def _optimise(sdf, hand: HandModel, betas: torch.Tensor, go0: np.ndarray, tr0: np.ndarray) -> tuple:
     """Adam over all starts at once; returns (global_orient, transl, hand_pose) (B, ...) tensors and energies (B,)."""
     B = len(go0)
@@ -494,7 +482,7 @@ def synthesize_grasp(obj, hand: HandModel, *, betas: np.ndarray, seed: int, appr
     sdf = _grasp_sdf(obj)
     bt = torch.as_tensor(b[None], dtype=hand.dtype)
     best = None
-    with _deterministic_torch():
+    with torch_fixed(TORCH_THREADS):
         for _ in range(MAX_BATCHES):
             go0, tr0 = _candidates(obj, sdf, hand.side, rng, N_STARTS, approach)
             go, tr, hp, energy = _optimise(sdf, hand, bt, go0, tr0)

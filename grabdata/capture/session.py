@@ -52,17 +52,18 @@ rows (model ``body``: 63 body + 45 left + 45 right hand values) go into
 
 from __future__ import annotations
 
-import contextlib
 import functools
 import os
 import zlib
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
 import torch
+
+from grabdata.determinism import torch_fixed
 from scipy.spatial.transform import Rotation
 
 from grabdata import __version__
@@ -172,17 +173,6 @@ def make_scene(subject: Subject, rng: np.random.Generator) -> Scene:
 # ----------------------------------------------------------------------------
 
 
-@contextlib.contextmanager
-def _torch_fixed() -> Iterator[None]:
-    """One torch thread inside (deterministic and fast on small batches); restored after."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(threads)
-
-
 @functools.lru_cache(maxsize=None)
 def _hand_model(side: str, dtype: torch.dtype = torch.float64):
     from grabdata.models.hand import HandModel
@@ -218,7 +208,7 @@ def _synthesize(key: tuple) -> tuple[tuple, Grasp, dict]:
     from grabdata.objects import get_object
 
     betas, seed, name, side = key
-    with _torch_fixed():
+    with torch_fixed(deterministic_algorithms=False):
         g = synthesize_grasp(get_object(name), _hand_model(side, torch.float32),
                              betas=np.frombuffer(betas, np.float64).copy(), seed=seed)
     pose = Pose.from_axis_angle(g.global_orient, g.transl)
@@ -432,7 +422,7 @@ def simulate_sequence(subject: Subject, obj, intent: str, *, repetition: int = 1
     T = len(motion.times)
     betas = torch.as_tensor(subject.betas, dtype=torch.float64)[None].expand(T, -1)
     params, verts, keypoints = {}, {}, {}
-    with torch.no_grad(), _torch_fixed():
+    with torch.no_grad(), torch_fixed(deterministic_algorithms=False):
         for side in SIDES:
             R, p = motion.wrist[side]
             go = Rotation.from_matrix(R).as_rotvec()
@@ -456,7 +446,7 @@ def simulate_sequence(subject: Subject, obj, intent: str, *, repetition: int = 1
     if body:
         from grabdata.capture import body as cb
 
-        with _torch_fixed():
+        with torch_fixed(deterministic_algorithms=False):
             fit = cb.solve_body(subject_body_betas(subject), motion.wrist, (0.0, scene.shoulders["right"][1]))
             ms = cb.body_marker_set(fit.betas)
             pts, nrm = cb.body_marker_points(fit, ms)
@@ -485,7 +475,7 @@ def simulate_sequence(subject: Subject, obj, intent: str, *, repetition: int = 1
         caps.append(keypoints[side][:, bones])  # (T, B, 2, 3)
         radii.append(r)
     if fit is not None:
-        with _torch_fixed():
+        with torch_fixed(deterministic_algorithms=False):
             c, r = cb.body_capsules(fit)
         caps.append(c)
         radii.append(r)

@@ -23,7 +23,6 @@ Register it with the runner by importing this module
 
 from __future__ import annotations
 
-import contextlib
 import functools
 from collections.abc import Mapping
 from pathlib import Path
@@ -32,6 +31,8 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 import torch
+
+from grabdata.determinism import torch_fixed
 from scipy.spatial.transform import Rotation
 
 from grabdata import schema
@@ -117,24 +118,13 @@ def sequence_contact(side: str, hand: Mapping[str, np.ndarray], obj, rotation: n
     for name in ("global_orient", "pose", "transl", "betas"):
         valid &= np.isfinite(hand[name]).all(1)
     idx = np.flatnonzero(valid)
-    with _one_thread():
+    with torch_fixed(deterministic_algorithms=False):
         for s in range(0, len(idx), batch_frames):
             _batch(model, sdf, faces, parts, hand, rotation, translation, idx[s : s + batch_frames], out,
                    contact_distance, band, exact)
             if progress is not None:
                 progress(s + min(batch_frames, len(idx) - s))
     return out
-
-
-@contextlib.contextmanager
-def _one_thread():
-    """torch on one thread inside (reductions in a fixed order: byte-identical outputs), restored after."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(n)
 
 
 def _batch(model, sdf, faces, parts, hand, rotation, translation, f, out, contact_distance, band, exact) -> None:

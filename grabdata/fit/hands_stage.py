@@ -38,6 +38,7 @@ import numpy as np
 import pyarrow as pa
 import torch
 
+from grabdata.determinism import torch_fixed
 from grabdata.errors import InputError
 
 from grabdata import schema
@@ -210,7 +211,7 @@ _STAGE_I: dict[tuple, "mosh.PlacementFit"] = {}
 def run_fit_hands(unit: WorkUnit, staging: Path, params: Mapping[str, Any]) -> tuple[list[Artifact], list[str]]:
     # one torch thread from the first op: deterministic, and safe in a worker forked
     # from a driver whose OpenMP pool is already running
-    with mosh.torch_deterministic():
+    with torch_fixed():
         return _run(unit, staging, params)
 
 

@@ -49,12 +49,12 @@ Example::
 
 from __future__ import annotations
 
-import contextlib
-from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
 import torch
+
+from grabdata.determinism import torch_fixed
 
 from grabdata.fit.rigid import kabsch
 from grabdata.models.hand import PARENTS, HandModel
@@ -69,7 +69,6 @@ __all__ = [
     "ShapedHand",
     "FrameFit",
     "PlacementFit",
-    "torch_deterministic",
     "marker_positions",
     "markers_with_jacobian",
     "skinned_with_jacobian",
@@ -102,20 +101,6 @@ LM_DAMPING = 1e-3
 LM_UP, LM_DOWN = 10.0, 0.3
 #: Parameters per frame: global orient 3, hand pose 45, translation 3.
 NX = 51
-
-
-@contextlib.contextmanager
-def torch_deterministic(threads: int = 1) -> Iterator[None]:
-    """Deterministic algorithms and a fixed thread count inside; the previous settings after."""
-    old_threads = torch.get_num_threads()
-    old_det = torch.are_deterministic_algorithms_enabled()
-    torch.set_num_threads(threads)
-    torch.use_deterministic_algorithms(True)
-    try:
-        yield
-    finally:
-        torch.use_deterministic_algorithms(old_det)
-        torch.set_num_threads(old_threads)
 
 
 @dataclass(frozen=True)
@@ -552,7 +537,7 @@ def fit_frames(shaped: ShapedHand, placement: Placement, points, *, names=None, 
     T = len(obs_np)
     mask_np = np.isfinite(obs_np).all(-1)
     palm = _palm_columns(names, M)
-    with torch_deterministic():
+    with torch_fixed():
         go0, tr0, ok = _rigid_start(shaped, placement, palm, obs_np)
         obs = torch.from_numpy(np.nan_to_num(obs_np))
         mask = torch.from_numpy(mask_np)
@@ -631,7 +616,7 @@ def fit_placement(shaped: ShapedHand, points, init: Placement, *, names=None, n_
     vrest = shaped.v_shaped.numpy()
     rest0 = rest_markers(shaped, init)
     placement = init
-    with torch_deterministic():
+    with torch_fixed():
         # poses of the picked frames from the initial placement, each frame on its own
         fit = fit_frames(shaped, init, obs_np, names=names, chunk=K, iterations=15, temporal_iterations=0, prior_weight=prior_weight)
         x = torch.from_numpy(fit.x)
