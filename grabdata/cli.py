@@ -301,5 +301,20 @@ def capture(
               f"ground truth in {summary.truth}  (next: grabdata ingest {summary.out} --root ROOT)", highlight=False)
 
 
+train_app = typer.Typer(help="Train a model on a root's tables (GrabNet, robot policies, the affordance model).", no_args_is_help=True)
+app.add_typer(train_app, name="train")
+sim_app = typer.Typer(help="Simulate dexterous robot grasping in MuJoCo (Adroit hand) and log rollouts.", no_args_is_help=True)
+app.add_typer(sim_app, name="sim")
+
+
+# --- contact statistics and plots (issue 5): `grabdata stats` ---
+
+
+# --- GrabNet (issue 6): `grabdata split`, `train grabnet`, `eval grabnet`, `grasp` ---
+
+
+# --- robot side (issue 7): `sim rollout`, `train policy`, `train affordance`, `eval policy` ---
+
+
 if __name__ == "__main__":  # pragma: no cover
     sys.exit(app())
