@@ -216,7 +216,7 @@ def fit(
     if not root.is_dir():
         raise _fail(InputError(f"{root}: no such folder; ingest C3D files into it first (grabdata ingest FILES --root {root})"))
     hands = {"seed": seed, "init": init, **({"betas_root": str(betas_root)} if betas_root else {})}
-    config = {"pipeline": {"stages": ["fit_objects", "fit_hands"]}, "fit_objects": {}, "fit_hands": hands}
+    config = {"pipeline": {"stages": ["fit_objects", "fit_hands", "poses_mcap"]}, "fit_objects": {}, "fit_hands": hands, "poses_mcap": {}}
     _exit_if_failed(_run_stages(root, config, executor, workers, address))
 
 

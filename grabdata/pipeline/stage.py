@@ -74,6 +74,7 @@ def _load_stages() -> None:
     import grabdata.contact.stage  # noqa: F401
     import grabdata.fit.hands_stage  # noqa: F401
     import grabdata.fit.objects_stage  # noqa: F401
+    import grabdata.fit.poses_mcap  # noqa: F401
     import grabdata.ingest.stage  # noqa: F401
 
 

@@ -1,0 +1,131 @@
+"""The ``poses_mcap`` pipeline stage: one MCAP per sequence with the fitted poses as frame transforms.
+
+Foxglove (and any MCAP reader) scrubs a sequence's poses beside its markers
+(the ingest stage's ``mcap/<seq>.mcap``) when both files are opened together.
+This stage writes ``mcap/<seq>.poses.mcap`` with two ``foxglove.FrameTransforms``
+channels on the capture's clock:
+
+* ``/tf/objects``: ``world`` → each object (``object_pose``: x_world = R x_object + t);
+* ``/tf/hands``: ``world`` → ``right_hand`` / ``left_hand``, the wrist joint of
+  the open hand model (``body_pose``: the wrist sits at the model's origin for
+  every shape, so its frame is (global_orient, transl)).
+
+Frames whose pose is missing (NaN) carry no transform for that child. A fit
+beats the capture's ground truth when a root holds both. Parameters
+(``[poses_mcap]``): ``compression`` ("zstd", "lz4" or "", default "lz4").
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from grabdata import schema
+from grabdata.io import parquet
+from grabdata.io.mcap import McapSequenceWriter
+from grabdata.pipeline.stage import Stage, WorkUnit, register
+from grabdata.store import Artifact, Store, hash_file
+
+__all__ = ["POSES_MCAP", "HAND_FRAMES", "hand_transforms", "object_transforms"]
+
+#: body_pose models written as hand frames, in this order.
+HAND_FRAMES = ("right_hand", "left_hand")
+
+
+def _pick(arts: list[Artifact]) -> Artifact:
+    return sorted(arts, key=lambda a: (a.stage == "capture", a.path))[0]
+
+
+def plan_poses_mcap(store: Store, params: Mapping[str, Any]) -> list[WorkUnit]:
+    tables: dict[str, dict[str, Artifact]] = {}
+    for table in ("object_pose", "body_pose"):
+        by_unit: dict[str, list[Artifact]] = {}
+        for a in store.find(table=table):
+            if a.path.endswith(".parquet"):
+                by_unit.setdefault(a.unit, []).append(a)
+        for unit, arts in by_unit.items():
+            tables.setdefault(unit, {})[table] = _pick(arts)
+    units = []
+    for key in sorted(tables):
+        found = tables[key]
+        units.append(WorkUnit(key=key, inputs={t: a.hash for t, a in sorted(found.items())},
+                              payload={"root": str(store.root), **{t: a.path for t, a in found.items()}}))
+    return units
+
+
+def _grid(frames: np.ndarray, values: np.ndarray, T: int, width: int) -> np.ndarray:
+    out = np.full((T, width), np.nan)
+    out[frames] = values
+    return out
+
+
+def object_transforms(table) -> tuple[np.ndarray, list[str], np.ndarray, np.ndarray]:
+    """From an ``object_pose`` table: times (T,) s, names (K,), translations (T, K, 3) m, quaternions (T, K, 4) xyzw."""
+    df = table.to_pandas()
+    T = int(df["frame"].max()) + 1
+    times = np.zeros(T)
+    times[df["frame"].to_numpy()] = df["time"].to_numpy()
+    names = sorted(str(n) for n in df["model"].unique())
+    trans = np.full((T, len(names), 3), np.nan)
+    quats = np.full((T, len(names), 4), np.nan)
+    for k, name in enumerate(names):
+        rows = df[df["model"] == name]
+        f = rows["frame"].to_numpy()
+        trans[:, k] = _grid(f, np.stack(rows["translation"].to_numpy()), T, 3)
+        wxyz = np.stack(rows["quaternion"].to_numpy()).astype(np.float64)
+        quats[:, k] = _grid(f, wxyz[:, [1, 2, 3, 0]], T, 4)
+    return times, names, trans, quats
+
+
+def hand_transforms(table) -> tuple[np.ndarray, list[str], np.ndarray, np.ndarray]:
+    """From a ``body_pose`` table: times (T,) s, hands (K,), wrist translations (T, K, 3) m, quaternions (T, K, 4) xyzw."""
+    df = table.to_pandas()
+    T = int(df["frame"].max()) + 1
+    times = np.zeros(T)
+    times[df["frame"].to_numpy()] = df["time"].to_numpy()
+    names = [m for m in HAND_FRAMES if (df["model"] == m).any()]
+    trans = np.full((T, len(names), 3), np.nan)
+    quats = np.full((T, len(names), 4), np.nan)
+    for k, name in enumerate(names):
+        rows = df[df["model"] == name]
+        f = rows["frame"].to_numpy()
+        go = np.stack(rows["global_orient"].to_numpy()).astype(np.float64)
+        ok = np.isfinite(go).all(1)
+        q = np.full((len(go), 4), np.nan)
+        q[ok] = Rotation.from_rotvec(go[ok]).as_quat()
+        trans[:, k] = _grid(f, np.stack(rows["transl"].to_numpy()), T, 3)
+        quats[:, k] = _grid(f, q, T, 4)
+    return times, names, trans, quats
+
+
+def run_poses_mcap(unit: WorkUnit, staging: Path, params: Mapping[str, Any]) -> tuple[list[Artifact], list[str]]:
+    root = Path(unit.payload["root"])
+    rel = f"mcap/{unit.key}.poses.mcap"
+    (staging / rel).parent.mkdir(parents=True, exist_ok=True)
+    with McapSequenceWriter(staging / rel, compression=params.get("compression", "lz4"), threads=1) as w:
+        w.add_metadata("grabdata.sequence", {"sequence": unit.key})
+        for table, topic, fn in (("object_pose", "/tf/objects", object_transforms), ("body_pose", "/tf/hands", hand_transforms)):
+            if table not in unit.payload:
+                continue
+            t = parquet.read_table(root / unit.payload[table], table)
+            times, names, trans, quats = fn(t)
+            if names:
+                w.write_frame_transforms(topic, times, "world", names, trans, quats, schema=schema.load(table).tag)
+    art = Artifact(path=rel, table="poses", schema="frame_transforms/1", hash=hash_file(staging / rel),
+                   size=(staging / rel).stat().st_size, stage="poses_mcap", unit=unit.key)
+    return [art], []
+
+
+POSES_MCAP = register(
+    Stage(
+        name="poses_mcap",
+        version=1,
+        plan=plan_poses_mcap,
+        run=run_poses_mcap,
+        description="object_pose + body_pose → MCAP frame transforms per sequence (Foxglove)",
+    )
+)
