@@ -98,6 +98,22 @@ def test_stage_i_recovers_placement_from_a_ring_start(hand, motion):
     assert again.rest.tobytes() == fit.rest.tobytes()
 
 
+def test_shape_is_estimated_from_markers_when_there_is_no_template(hand, motion):
+    ms = nominal_marker_set("right", BETAS)
+    points, _ = _markers(hand, motion, ms)
+    frames = np.arange(0, len(motion), 5)
+    mean = mosh.ShapedHand(hand, np.zeros(10))
+    start = mosh.fit_frames(mean, _true(ms), points[frames], names=ms.names, temporal_iterations=0)
+    betas, poses = mosh.fit_shape(hand, _true(ms), points[frames], start.x)
+    truth = mosh.ShapedHand(hand, BETAS).v_shaped.numpy()
+    err_mean = np.linalg.norm(mean.v_shaped.numpy() - truth, axis=1).mean()
+    err_fit = np.linalg.norm(mosh.ShapedHand(hand, betas).v_shaped.numpy() - truth, axis=1).mean()
+    assert err_fit < 0.5 * err_mean, (err_fit, err_mean, betas)
+    assert abs(betas[0] - BETAS[0]) < 0.25  # overall size
+    again, _ = mosh.fit_shape(hand, _true(ms), points[frames], start.x)
+    assert again.tobytes() == betas.tobytes()
+
+
 def test_closest_points_on_mesh_find_surface_points(hand):
     v, f = hand.v_template.numpy(), hand.faces.numpy()
     rng = np.random.default_rng(0)

@@ -16,11 +16,17 @@ Outputs: ``body_pose`` per sequence (flag ``fit``; ``interpolated`` where the
 hand had no visible marker; residual = RMS marker residual, metres) and, from
 the unit of the subject's first sequence, ``marker_placement/subject=S/S.parquet``
 (flag ``fit``). Betas are known (S.8): read from ``betas_root``'s
-``body_pose`` (e.g. a synthetic capture's truth), else the mean shape (zeros).
+``body_pose`` (e.g. a synthetic capture's truth). Without a template the shape
+is estimated in stage I (:func:`grabdata.fit.mosh.fit_shape` on stage I's
+frames, then stage I again with that shape) and the unit notes it; weakly
+identified coefficients stay near the prior's mean, so give templates when
+there are any.
 
 Parameters (the ``[fit_hands]`` table of a pipeline config):
 
-* ``betas_root``: a root whose ``body_pose`` holds each subject's betas (default: none, mean shape);
+* ``betas_root``: a root whose ``body_pose`` holds each subject's betas (default: none);
+* ``estimate_shape``: without ``betas_root``, estimate the shape from the markers (default true) or use the mean shape (false);
+* ``stage_i_rounds``: stage I's LM rounds, each followed by re-projection onto the mesh (default 2);
 * ``seed``: stage I's frame picker and 1-ring start (default 0);
 * ``init``: ``"ring"`` (default, S.8's evaluation start) or ``"nominal"``;
 * ``stage_i_frames``: frames of stage I (default 12, MoSh's).
@@ -205,7 +211,7 @@ def _nearest_vertex(shaped: mosh.ShapedHand, placement: mosh.Placement) -> np.nd
 # subject gets the same placement: a worker computes it once and reuses it for the subject's
 # other sequences (keyed by the hash of all the subject's marker files; deterministic, so a
 # cached result is byte-identical to a recomputed one).
-_STAGE_I: dict[tuple, "mosh.PlacementFit"] = {}
+_STAGE_I: dict[tuple, tuple["mosh.PlacementFit", np.ndarray]] = {}
 
 
 def run_fit_hands(unit: WorkUnit, staging: Path, params: Mapping[str, Any]) -> tuple[list[Artifact], list[str]]:
@@ -241,19 +247,31 @@ def _run(unit: WorkUnit, staging: Path, params: Mapping[str, Any]) -> tuple[list
         if sum(c >= 0 for c in cols) < 3:
             notes.append(f"{model}: fewer than 3 of its markers in {unit.key}; no fit")
             continue
+        estimate = not params.get("betas_root") and bool(params.get("estimate_shape", True))
+        rounds = int(params.get("stage_i_rounds", 2))
         shaped = mosh.ShapedHand(_hand(side), betas)
         init_kind = params.get("init", "ring")
-        key = (str(root), subject, side, unit.inputs["subject_markers"], seed, n_frames, init_kind, betas.tobytes())
-        pfit = _STAGE_I.get(key)
-        if pfit is None:
+        key = (str(root), subject, side, unit.inputs["subject_markers"], seed, n_frames, init_kind, betas.tobytes(), estimate, rounds)
+        cached = _STAGE_I.get(key)
+        if cached is not None:
+            pfit, betas = cached
+            shaped = mosh.ShapedHand(_hand(side), betas)
+        else:
             pooled = np.concatenate([_points(s, hand_columns(s.labels, subject, names)[0]) for s in subject_markers().values()])
             if init_kind == "nominal":
                 init = mosh.Placement(nominal.face, nominal.barycentric, nominal.offset)
             else:
                 rng = np.random.default_rng(np.random.SeedSequence([seed, SIDES.index(side), 0x1A]))
                 init = mosh.random_ring_placement(shaped.faces.numpy(), nominal.vertex, nominal.offset, rng)
-            pfit = mosh.fit_placement(shaped, pooled, init, names=names, n_frames=n_frames, seed=seed)
-            _STAGE_I[key] = pfit
+            pfit = mosh.fit_placement(shaped, pooled, init, names=names, n_frames=n_frames, seed=seed, rounds=rounds)
+            if estimate:
+                betas, _ = mosh.fit_shape(_hand(side), pfit.placement, pooled[pfit.frames], pfit.poses)
+                shaped = mosh.ShapedHand(_hand(side), betas)
+                pfit = mosh.fit_placement(shaped, pooled, init, names=names, n_frames=n_frames, seed=seed, rounds=rounds)
+            _STAGE_I[key] = (pfit, betas)
+        if estimate:
+            notes.append(f"{model}: no shape template (fit_hands.betas_root); betas estimated from the markers: "
+                         + " ".join(f"{b:+.2f}" for b in betas))
         ffit = mosh.fit_frames(shaped, pfit.placement, _points(m, cols), names=names)
         frame_fits[model] = (ffit, betas)
         place_fits[model] = (names, pfit, _nearest_vertex(shaped, pfit.placement))
@@ -278,7 +296,7 @@ def _run(unit: WorkUnit, staging: Path, params: Mapping[str, Any]) -> tuple[list
 FIT_HANDS = register(
     Stage(
         name="fit_hands",
-        version=1,
+        version=2,
         plan=plan_fit_hands,
         run=run_fit_hands,
         description="labelled hand markers → marker_placement (stage I, per subject) + body_pose (stage II, per frame)",

@@ -78,6 +78,8 @@ __all__ = [
     "random_ring_placement",
     "fit_frames",
     "fit_placement",
+    "fit_shape",
+    "SHAPE_SIGMA",
 ]
 
 #: Marker noise the data term is scaled by, metres (GRAB S.8: 1 mm per axis).
@@ -94,6 +96,9 @@ PRIOR_WEIGHT = 1.0
 #: (the gauge: markers sliding together while the poses follow them). Tuned on
 #: synthetic captures: 0.005–0.02 m give stage-I medians within ~0.5 mm.
 PLACEMENT_SIGMA = 0.01
+#: Stage I without a subject template: the Gaussian prior on the shape coefficients
+#: (one sigma; the model's betas are unit-variance), the trade-off against 1 mm of marker error.
+SHAPE_SIGMA = 1.0
 #: Markers that ride the palm (joint 0) and give the wrist's rigid start, by name suffix.
 PALM_MARKERS = ("MC2", "MC3", "MC4", "MC5", "WRA", "WRB")
 #: Levenberg-Marquardt damping: start, and factor up / down on a rejected / accepted step.
@@ -594,7 +599,7 @@ class PlacementFit:
 
 
 def fit_placement(shaped: ShapedHand, points, init: Placement, *, names=None, n_frames: int = 12, seed: int = 0,
-                  rounds: int = 1, iterations: int = 40, prior_weight: float = PRIOR_WEIGHT,
+                  rounds: int = 2, iterations: int = 40, prior_weight: float = PRIOR_WEIGHT,
                   placement_sigma: float = PLACEMENT_SIGMA) -> PlacementFit:
     """Stage I: the latent marker placement of one hand, jointly with the poses of ``n_frames`` frames.
 
@@ -686,3 +691,79 @@ def fit_placement(shaped: ShapedHand, points, init: Placement, *, names=None, n_
     d2 = ((pred - obs_np) ** 2).sum(-1)[mask_np]
     rest = rest_markers(shaped, placement)
     return PlacementFit(placement, rest, frames, x.numpy(), float(np.sqrt(d2.mean())))
+
+
+def _shaped_with(base: ShapedHand, model: HandModel, betas: torch.Tensor) -> ShapedHand:
+    """A copy of ``base`` whose rest vertices and joints are functions of ``betas`` (k,) (differentiable)."""
+    k = betas.shape[0]
+    f64 = torch.float64
+    out = object.__new__(ShapedHand)
+    out.__dict__.update(base.__dict__)
+    out.v_shaped = model.v_template.to(f64) + torch.einsum("vck,k->vc", model.shapedirs[..., :k].to(f64), betas)
+    out.j_rest = model.j_template.to(f64) + torch.einsum("jck,k->jc", model.joint_shapedirs[..., :k].to(f64), betas)
+    return out
+
+
+def fit_shape(model: HandModel, placement: Placement, points, poses, *, iterations: int = 25, n_betas: int = 10,
+              shape_sigma: float = SHAPE_SIGMA, prior_weight: float = PRIOR_WEIGHT) -> tuple[np.ndarray, np.ndarray]:
+    """Stage I without a template: the hand's shape coefficients from its markers.
+
+    model: the hand (flat_hand_mean). placement: the markers' placement (kept
+    fixed; its surface points move with the shape). points: (K, M, 3) float
+    metres, NaN missing: the frames stage I used (:attr:`PlacementFit.frames`).
+    poses: (K, 51) float64, their poses (:attr:`PlacementFit.poses`), refitted
+    jointly. Levenberg-Marquardt over (betas, K poses) at once, a fixed number
+    of iterations: the pose columns of the Jacobian are analytic
+    (:func:`markers_with_jacobian`), the shape columns forward-mode autograd
+    through the shape space; the betas have the prior N(0, shape_sigma²), the
+    poses the model's pose prior and joint limits. Returns (betas (n_betas,)
+    float64, poses (K, 51) float64).
+    """
+    obs_np = np.asarray(points, np.float64)
+    K, M = obs_np.shape[:2]
+    mask = torch.from_numpy(np.isfinite(obs_np).all(-1))
+    obs = torch.from_numpy(np.nan_to_num(obs_np))
+    w = mask[..., None].double() / MARKER_SIGMA  # (K, M, 1)
+    base = ShapedHand(model, np.zeros(n_betas))
+    k, N = n_betas, n_betas + K * NX
+
+    def split(z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return z[:k], z[k:].reshape(K, NX)
+
+    def cost(zb: torch.Tensor) -> torch.Tensor:
+        b, x = split(zb[0])
+        sh = ShapedHand(model, b.numpy())
+        r = (marker_positions(sh, placement, x) - obs) * w
+        return ((r * r).sum() + (_prior_residuals(sh, x, prior_weight) ** 2).sum() + ((b / shape_sigma) ** 2).sum())[None]
+
+    def system(zb: torch.Tensor):
+        b, x = split(zb[0])
+        sh = ShapedHand(model, b.numpy())
+        m, dm, _ = markers_with_jacobian(sh, placement, x)
+        r = ((m - obs) * w).reshape(K, M * 3)
+        Jx = (dm * w[..., None]).reshape(K, M * 3, NX)
+        Jb = torch.func.jacfwd(lambda bb: marker_positions(_shaped_with(base, model, bb), placement, x))(b)  # (K, M, 3, k)
+        Jb = (Jb * w[..., None]).reshape(K, M * 3, k)
+        H = torch.zeros(N, N, dtype=torch.float64)
+        g = torch.zeros(N, dtype=torch.float64)
+        H[:k, :k] = torch.einsum("kri,krj->ij", Jb, Jb) + torch.eye(k, dtype=torch.float64) / shape_sigma**2
+        g[:k] = torch.einsum("kri,kr->i", Jb, r) + b / shape_sigma**2
+        rp, dp = _prior_system(sh, x, prior_weight)  # (K, 90)
+        for f in range(K):
+            sl = slice(k + f * NX, k + (f + 1) * NX)
+            Hf = Jx[f].T @ Jx[f]
+            Hf[3:48, 3:48] += torch.diag(dp[f, :45] ** 2 + dp[f, 45:] ** 2)
+            H[sl, sl] = Hf
+            gf = Jx[f].T @ r[f]
+            gf[3:48] += dp[f, :45] * rp[f, :45] + dp[f, 45:] * rp[f, 45:]
+            g[sl] = gf
+            H[:k, sl] = Jb[f].T @ Jx[f]
+            H[sl, :k] = H[:k, sl].T
+        c = (r * r).sum() + (rp * rp).sum() + ((b / shape_sigma) ** 2).sum()
+        return c[None], g[None], H[None]
+
+    z = torch.cat([torch.zeros(k, dtype=torch.float64), torch.as_tensor(np.asarray(poses, np.float64)).reshape(-1)])[None]
+    with torch_fixed():
+        z = _lm(system, cost, z, iterations)[0]
+    b, x = split(z)
+    return b.numpy().copy(), x.numpy().copy()
