@@ -157,3 +157,16 @@ def test_fit_hands_stage_writes_tables_that_match_the_truth(tmp_path):
     r = evaluate(cap.truth, tmp_path / "a")
     assert r["stage_i"]["n"] == 42 and r["stage_i"]["median"] < 5.0, r["stage_i"]
     assert r["stage_ii"]["mean"] < 8.0, r["stage_ii"]
+
+
+def test_fitting_kinematics_match_the_model_library(hand, motion):
+    from grabdata.models.lbs import axis_angle_to_matrix, forward_kinematics
+    from grabdata.models.hand import PARENTS
+
+    shaped = mosh.ShapedHand(hand, BETAS)
+    x = torch.from_numpy(motion[::15].copy())
+    R = axis_angle_to_matrix(x[:, :48].reshape(-1, 16, 3))
+    Rg, joints = mosh._world_joints(R, shaped.j_rest)
+    kin = forward_kinematics(R, shaped.j_rest.expand(len(x), 16, 3), PARENTS)
+    np.testing.assert_allclose(joints.numpy(), kin.joints.numpy(), atol=1e-12)
+    np.testing.assert_allclose(Rg.numpy(), kin.transforms[..., :3, :3].numpy(), atol=1e-12)

@@ -163,22 +163,28 @@ class ShapedHand:
         without in-place ops so that ``torch.func`` transforms it.
         """
         B = x.shape[0]
-        pose = x[:, :48].reshape(B, 16, 3)
-        R = axis_angle_to_matrix(pose)  # (B, 16, 3, 3)
         J = self.j_rest
-        Rg, tg = [R[:, 0]], [J[0].expand(B, 3)]
-        for j in range(1, 16):
-            p = PARENTS[j]
-            Rg.append(Rg[p] @ R[:, j])
-            tg.append(tg[p] + torch.einsum("bij,j->bi", Rg[p], J[j] - J[p]))
-        Rg = torch.stack(Rg, 1)  # (B, 16, 3, 3)
-        tg = torch.stack(tg, 1)  # (B, 16, 3)
+        Rg, tg = _world_joints(axis_angle_to_matrix(x[:, :48].reshape(B, 16, 3)), J)
         shift = tg - torch.einsum("bjik,jk->bji", Rg, J)
         w = self.weights if vertices is None else self.weights[vertices]
         v = self.v_shaped if vertices is None else self.v_shaped[vertices]
         Rb = torch.einsum("sj,bjik->bsik", w, Rg)
         sb = torch.einsum("sj,bji->bsi", w, shift)
         return torch.einsum("bsik,sk->bsi", Rb, v) + sb + x[:, None, 48:51]
+
+
+def _world_joints(R: torch.Tensor, J: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Forward kinematics of the hand's tree: local rotations R (B, 16, 3, 3) and rest joints J (16, 3)
+    → world rotations Rg (B, 16, 3, 3) and joint positions (B, 16, 3), before translation
+    (column vectors, ``G_j = G_parent @ [R_j | J_j - J_parent]``, as :func:`grabdata.models.lbs.forward_kinematics`).
+    Written without in-place ops so that ``torch.func`` transforms it."""
+    B = R.shape[0]
+    Rg, tg = [R[:, 0]], [J[0].expand(B, 3)]
+    for j in range(1, 16):
+        p = PARENTS[j]
+        Rg.append(Rg[p] @ R[:, j])
+        tg.append(tg[p] + torch.einsum("bij,j->bi", Rg[p], J[j] - J[p]))
+    return torch.stack(Rg, 1), torch.stack(tg, 1)
 
 
 def _face_point(tri: torch.Tensor, bary: torch.Tensor, offset: torch.Tensor) -> torch.Tensor:
@@ -359,16 +365,9 @@ def skinned_with_jacobian(shaped: ShapedHand, x: torch.Tensor, vertices: torch.T
     """
     B = x.shape[0]
     pose = x[:, :48].reshape(B, 16, 3)
-    R = axis_angle_to_matrix(pose)
     Jr = _right_jacobian(pose)
     J = shaped.j_rest
-    Rg, tg = [R[:, 0]], [J[0].expand(B, 3)]
-    for j in range(1, 16):
-        p = PARENTS[j]
-        Rg.append(Rg[p] @ R[:, j])
-        tg.append(tg[p] + torch.einsum("bij,j->bi", Rg[p], J[j] - J[p]))
-    Rg = torch.stack(Rg, 1)  # (B, 16, 3, 3)
-    o = torch.stack(tg, 1)  # (B, 16, 3)
+    Rg, o = _world_joints(axis_angle_to_matrix(pose), J)
     A = Rg @ Jr  # (B, 16, 3, 3): column i = world angular velocity per unit θ_k,i
     w = shaped.weights[vertices]  # (S, 16)
     rest = shaped.v_shaped[vertices]
