@@ -43,3 +43,28 @@ def test_object_poses_from_an_ingested_capture(tmp_path):
     assert store.validate() == []
     again = run_stage("fit_objects", store, {}, executor=LocalExecutor(1), progress=False)
     assert again.skipped == ["s1_mug_lift_1"]
+
+
+def test_the_table_gets_a_pose_from_its_own_markers(tmp_path):
+    from grabdata.capture.markers import SURFACE_MARKER_RADIUS, table_markers
+
+    mug = get_object("mug")
+    T, height = 60, 0.93
+    names, where = table_markers(height, (1.0, 0.7))
+    rng = np.random.default_rng(1)
+    table = np.broadcast_to(where, (T, len(names), 3)) + rng.normal(scale=0.001, size=(T, len(names), 3))
+    table[10:30, 1] = np.nan
+    cup = np.broadcast_to(mug.markers + [0.1, 0.0, height], (T, len(mug.markers), 3))
+    path = tmp_path / "s1" / "mug_lift_1.c3d"
+    path.parent.mkdir()
+    write_c3d(path, np.concatenate([table, cup], axis=1) * 1000, [f"table:{n}" for n in names] + [f"mug:{n}" for n in mug.marker_names], 120.0)
+    store = Store(tmp_path / "root")
+    run_stage("ingest", store, {"sources": [str(path)]}, executor=LocalExecutor(1), progress=False)
+    run_stage("fit_objects", store, {}, executor=LocalExecutor(1), progress=False)
+    pose = pd.read_parquet(tmp_path / "root" / "object_pose")
+    rows = pose[pose["model"] == "table"].sort_values("frame")
+    assert set(pose["model"].astype(str)) == {"mug", "table"} and len(rows) == T
+    trans = np.stack(rows["translation"].to_numpy())
+    np.testing.assert_allclose(trans.mean(0), [0.0, 0.0, height + SURFACE_MARKER_RADIUS], atol=0.001)  # the top's middle
+    assert np.degrees(np.linalg.norm(np.stack(rows["rotation"].to_numpy()), axis=1)).max() < 0.5
+    assert (rows["flag"] == "fit").all()

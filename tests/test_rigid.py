@@ -100,3 +100,27 @@ def test_slerp_endpoints_and_shortest_path():
 def test_bad_shapes_are_refused():
     with pytest.raises(ValueError, match=r"observed must be \(T, 8, 3\)"):
         fit_rigid(np.zeros((8, 3)), np.zeros((5, 7, 3)))
+
+
+def test_self_layout_fits_a_body_without_a_known_layout():
+    from scipy.spatial.transform import Rotation
+
+    from grabdata.fit.rigid import self_layout
+
+    rng = np.random.default_rng(4)
+    body = rng.uniform(-0.4, 0.4, (6, 3)) * [1, 1, 0.01]
+    T = 40
+    R = Rotation.from_rotvec(np.outer(np.linspace(0, 0.3, T), [0, 0, 1])).as_matrix()
+    t = np.stack([np.linspace(0, 0.1, T), np.zeros(T), np.full(T, 0.9)], 1)
+    obs = np.einsum("tij,kj->tki", R, body) + t[:, None]
+    obs[:10, 2] = np.nan  # no frame shows all six: marker 2 is placed from frames 10+,
+    obs[10:, 0] = np.nan  # where the reference frame's marker 0 is gone
+    layout = self_layout(obs)
+    fit = fit_rigid(layout, obs)
+    np.testing.assert_allclose(layout.mean(0), 0, atol=1e-12)
+    pred = np.einsum("tij,kj->tki", fit.rotation, layout) + fit.translation[:, None]
+    np.testing.assert_allclose(np.where(np.isfinite(obs), pred, np.nan), obs, atol=1e-9)
+    with pytest.raises(ValueError, match="never seen"):
+        bad = obs.copy()
+        bad[:, 3] = np.nan
+        self_layout(bad)

@@ -2,8 +2,13 @@
 
 An object is a Vicon model (label prefix) whose name is in the object catalog;
 its markers are matched to the catalog's layout by name (``mug:M03`` → ``M03``).
-Labels that the layout does not know are reported and ignored. Output: one
-``object_pose`` table per sequence, beside the ingest tables.
+Labels that the layout does not know are reported and ignored. Rigid bodies
+without a catalog layout (``[fit_objects] static_models``, default the
+``table``) get one from their own markers (:func:`grabdata.fit.rigid.self_layout`:
+origin at the markers' centroid, world axes, in the frame where most are
+seen), so the table's row gives its top's height and any motion. Output: one
+``object_pose`` table per sequence, beside the ingest tables; consumers that
+need a mesh use the catalog objects' rows only.
 """
 
 from __future__ import annotations
@@ -17,13 +22,16 @@ import pyarrow as pa
 from scipy.spatial.transform import Rotation
 
 from grabdata import schema
-from grabdata.fit.rigid import fit_rigid
+from grabdata.fit.rigid import fit_rigid, self_layout
 from grabdata.io import parquet
 from grabdata.pipeline.stage import Stage, WorkUnit, register
 from grabdata.query import load_markers
 from grabdata.store import Artifact, Store, hash_file
 
-__all__ = ["FIT_OBJECTS", "object_pose_table"]
+__all__ = ["FIT_OBJECTS", "STATIC_MODELS", "object_pose_table"]
+
+#: Rigid bodies fitted with a layout from their own markers (no catalog mesh).
+STATIC_MODELS = ("table",)
 
 
 def plan_fit_objects(store: Store, params: Mapping[str, Any]) -> list[WorkUnit]:
@@ -73,7 +81,19 @@ def run_fit_objects(unit: WorkUnit, staging: Path, params: Mapping[str, Any]) ->
     notes: list[str] = []
     tables = []
     models = sorted({lab.split(":", 1)[0] for lab in m.labels if ":" in lab})
+    static = set(params.get("static_models", STATIC_MODELS))
     for name in models:
+        if name in static and name not in known:
+            cols = [j for j, lab in enumerate(m.labels) if lab.split(":", 1)[0] == name]
+            observed = m.points[:, cols].astype(np.float64)
+            try:
+                layout = self_layout(observed)
+            except ValueError as exc:
+                notes.append(f"{name}: {exc}")
+                continue
+            fit = fit_rigid(layout, observed, reject_distance=params.get("reject_distance", 0.008))
+            tables.append(object_pose_table(unit.key, m.times, name, fit))
+            continue
         if name not in known:
             continue
         obj = get_object(name)
@@ -102,7 +122,7 @@ def run_fit_objects(unit: WorkUnit, staging: Path, params: Mapping[str, Any]) ->
 FIT_OBJECTS = register(
     Stage(
         name="fit_objects",
-        version=1,
+        version=2,
         plan=plan_fit_objects,
         run=run_fit_objects,
         description="labelled object markers → object_pose (rigid 6-DoF per frame)",

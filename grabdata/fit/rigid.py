@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["RigidFit", "kabsch", "fit_rigid", "slerp", "FLAG_FIT", "FLAG_INTERPOLATED", "FLAG_MISSING"]
+__all__ = ["RigidFit", "kabsch", "fit_rigid", "self_layout", "slerp", "FLAG_FIT", "FLAG_INTERPOLATED", "FLAG_MISSING"]
 
 MIN_MARKERS = 3  # a rigid pose needs three non-collinear points
 REJECT_DISTANCE = 0.008  # m: far above 1 mm-σ noise (|e| < 5 mm at 3σ), far below a swapped pair (markers ≥ 2 cm apart, S.10)
@@ -79,6 +79,41 @@ def _residuals(layout: np.ndarray, observed: np.ndarray, R: np.ndarray, t: np.nd
     """(T, K) distance of each observed marker from its fitted place (NaN where missing)."""
     pred = np.einsum("tij,kj->tki", R, layout) + t[:, None]
     return np.linalg.norm(pred - observed, axis=-1)
+
+
+def self_layout(observed: np.ndarray) -> np.ndarray:
+    """A marker layout from the markers themselves, for a rigid body without a known one (the table).
+
+    observed: (T, K, 3) world positions, metres, NaN missing. The layout is the
+    markers' positions in a reference frame, the frame where the most of them
+    are visible (the first such), with the markers missing there filled in by
+    a rigid fit to the others at their median place relative to the visible ones
+    over the frames where both are seen; its origin is the markers' centroid and its axes the world's.
+    So the fitted pose is the body's motion from that frame: for a static
+    table, identity rotation and the centroid of its markers (the middle of the
+    top, one marker radius above it). Returns (K, 3) float64; raises ValueError
+    when a marker is never seen or fewer than 3 are ever seen together.
+    """
+    obs = np.asarray(observed, np.float64)
+    if obs.ndim != 3 or obs.shape[-1] != 3:
+        raise ValueError(f"observed must be (T, K, 3), got {obs.shape}")
+    vis = np.isfinite(obs).all(-1)
+    if not vis.any(0).all():
+        raise ValueError(f"markers {np.flatnonzero(~vis.any(0)).tolist()} are never seen; no layout")
+    ref = int(np.argmax(vis.sum(1)))
+    if vis[ref].sum() < MIN_MARKERS:
+        raise ValueError("fewer than 3 markers are ever visible together; no layout")
+    layout = np.where(vis[ref][:, None], obs[ref], np.nan)
+    shared = vis & vis[ref][None]  # (T, K): seen in the frame and in the reference
+    for k in np.flatnonzero(~vis[ref]):
+        frames = np.flatnonzero(vis[:, k] & (shared.sum(1) >= MIN_MARKERS))
+        if not len(frames):
+            raise ValueError(f"marker {k} is never seen with 3 of the reference frame's markers; no layout")
+        P = np.nan_to_num(obs[frames])
+        Q = np.broadcast_to(np.nan_to_num(layout), P.shape)
+        R, t, _ = kabsch(P, Q, shared[frames].astype(np.float64))  # each frame → the reference frame
+        layout[k] = np.median(np.einsum("bij,bj->bi", R, P[:, k]) + t, axis=0)
+    return layout - layout.mean(0)
 
 
 def fit_rigid(
