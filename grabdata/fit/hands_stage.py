@@ -29,7 +29,10 @@ Parameters (the ``[fit_hands]`` table of a pipeline config):
 * ``stage_i_rounds``: stage I's LM rounds, each followed by re-projection onto the mesh (default 2);
 * ``seed``: stage I's frame picker and 1-ring start (default 0);
 * ``init``: ``"ring"`` (default, S.8's evaluation start) or ``"nominal"``;
-* ``stage_i_frames``: frames of stage I (default 12, MoSh's).
+* ``stage_i_frames``: frames of stage I (default 12, MoSh's);
+* ``body``: also fit the whole body (:mod:`grabdata.fit.body_fit`) where the sequence has the
+  capture's 45 body markers (default true); its ``body_pose`` rows (model ``body``) carry
+  63 body values then the left and right hand fits' 45 each, as :class:`~grabdata.models.body.BodyModel` takes them.
 """
 
 from __future__ import annotations
@@ -126,6 +129,7 @@ def _points(m, cols) -> np.ndarray:
 
 
 def _betas(params: Mapping[str, Any], subject: str, side: str) -> np.ndarray:
+    """The subject's betas for ``side`` ("right", "left" or "body") from ``betas_root``; zeros without one."""
     root = params.get("betas_root")
     if not root:
         return np.zeros(10)
@@ -136,9 +140,10 @@ def _betas(params: Mapping[str, Any], subject: str, side: str) -> np.ndarray:
         raise InputError(f"betas_root {root} has no body_pose table; set fit_hands.betas_root to a root with ground-truth shapes (a capture's truth) or remove it")
     t = parquet.read_table(path, "body_pose", filter=(pc.field("subject") == subject), columns=["model", "betas"])
     models = [str(x) for x in t.column("model").to_pylist()]
-    rows = [i for i, mm in enumerate(models) if mm == f"{side}_hand"]
+    name = "body" if side == "body" else f"{side}_hand"
+    rows = [i for i, mm in enumerate(models) if mm == name]
     if not rows:
-        raise InputError(f"betas_root {root} has no {side}_hand rows for subject {subject}; fit it with the mean shape by removing betas_root")
+        raise InputError(f"betas_root {root} has no {name} rows for subject {subject}; fit it with the mean shape by removing betas_root")
     return np.asarray(t.column("betas")[rows[0]].as_py(), np.float64)
 
 
@@ -146,9 +151,13 @@ def _fsl(a: np.ndarray, n: int) -> pa.FixedSizeListArray:
     return pa.FixedSizeListArray.from_arrays(pa.array(np.ascontiguousarray(a, np.float32).reshape(-1)), n)
 
 
-def _lists(a: np.ndarray) -> pa.ListArray:
-    n, k = a.shape
-    return pa.ListArray.from_arrays(pa.array(np.arange(0, n * k + 1, k, dtype=np.int32)), pa.array(np.ascontiguousarray(a, np.float32).reshape(-1)))
+def _lists(blocks) -> pa.ListArray:
+    """Row blocks (n_i, k_i) of possibly different widths → one list<float32> column, rows in block order."""
+    blocks = [np.asarray(b) for b in blocks]
+    sizes = np.concatenate([np.full(len(b), b.shape[1], np.int32) for b in blocks])
+    offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int32)
+    values = np.concatenate([np.ascontiguousarray(b, np.float32).reshape(-1) for b in blocks])
+    return pa.ListArray.from_arrays(pa.array(offsets), pa.array(values))
 
 
 def body_pose_table(sequence: str, times: np.ndarray, fits: Mapping[str, tuple[mosh.FrameFit, np.ndarray]]) -> pa.Table:
@@ -170,9 +179,9 @@ def body_pose_table(sequence: str, times: np.ndarray, fits: Mapping[str, tuple[m
         "time": pa.array(np.tile(np.asarray(times, np.float64), len(fits))),
         "model": pa.array(cols["model"]).dictionary_encode(),
         "global_orient": _fsl(np.concatenate(cols["go"]), 3),
-        "pose": _lists(np.concatenate(cols["pose"])),
+        "pose": _lists(cols["pose"]),
         "transl": _fsl(np.concatenate(cols["transl"]), 3),
-        "betas": _lists(np.concatenate(cols["betas"])),
+        "betas": _lists(cols["betas"]),
         "residual": pa.array(np.concatenate(cols["res"]).astype(np.float32)),
         "flag": pa.array(cols["flag"]).dictionary_encode(),
     })
@@ -275,6 +284,11 @@ def _run(unit: WorkUnit, staging: Path, params: Mapping[str, Any]) -> tuple[list
         ffit = mosh.fit_frames(shaped, pfit.placement, _points(m, cols), names=names)
         frame_fits[model] = (ffit, betas)
         place_fits[model] = (names, pfit, _nearest_vertex(shaped, pfit.placement))
+    if params.get("body", True):
+        body = _fit_body(m, unit, params, subject, seed, n_frames, subject_markers, frame_fits, notes)
+        if body is not None:
+            frame_fits["body"], place_fits["body"], body_unknown = body
+            seen_unknown = [u & body_unknown for u in seen_unknown]
     unknown = sorted(set.intersection(*seen_unknown)) if seen_unknown else []
     if unknown:
         notes.append(f"{subject}: labels in neither hand's marker set, ignored: {', '.join(unknown)}")
@@ -291,6 +305,51 @@ def _run(unit: WorkUnit, staging: Path, params: Mapping[str, Any]) -> tuple[list
         parquet.write_table(placement_table(place_fits), staging / rel, s)
         arts.append(Artifact(path=rel, table="marker_placement", schema=s.tag, hash=hash_file(staging / rel), size=(staging / rel).stat().st_size, stage="fit_hands", unit=unit.key))
     return arts, notes
+
+
+@functools.lru_cache(maxsize=1)
+def _body_model():
+    from grabdata.models.body import BodyModel
+
+    return BodyModel(dtype=torch.float64)
+
+
+def _fit_body(m, unit, params, subject, seed, n_frames, subject_markers, frame_fits, notes):
+    """The body's stage I (cached per subject) and stage II, when the sequence has its markers.
+
+    Returns (FrameFit with pose = 63 body + 45 left + 45 right hand values (the hand
+    fits' poses, zeros where a hand was not fitted), (names, PlacementFit, vertex (M,)),
+    the subject's labels outside the body set) or None.
+    """
+    from grabdata.capture.body import body_marker_set
+    from grabdata.fit import body_fit
+
+    betas = _betas(params, subject, "body") if params.get("betas_root") else np.zeros(10)
+    nominal = body_marker_set(betas)
+    names = list(nominal.names)
+    cols, unknown = hand_columns(m.labels, subject, names)
+    if sum(c >= 0 for c in cols) < body_fit.MIN_BODY_MARKERS:
+        return None
+    if not params.get("betas_root"):
+        notes.append("body: no shape template (fit_hands.betas_root); the mean body shape is used")
+    shaped = body_fit.ShapedBody(_body_model(), betas)
+    key = ("body", str(unit.payload["root"]), subject, unit.inputs["subject_markers"], seed, n_frames, betas.tobytes())
+    cached = _STAGE_I.get(key)
+    if cached is None:
+        pooled = np.concatenate([_points(s, hand_columns(s.labels, subject, names)[0]) for s in subject_markers().values()])
+        rng = np.random.default_rng(np.random.SeedSequence([seed, 2, 0x1A]))
+        if params.get("init", "ring") == "nominal":
+            init = mosh.Placement(nominal.face, nominal.barycentric, nominal.offset)
+        else:
+            init = mosh.random_ring_placement(shaped.faces.numpy(), nominal.vertex, nominal.offset, rng)
+        cached = (body_fit.fit_body_placement(shaped, pooled, init, n_frames=n_frames, seed=seed), betas)
+        _STAGE_I[key] = cached
+    pfit = cached[0]
+    x, rms, visible = body_fit.fit_body_frames(shaped, pfit.placement, _points(m, cols))
+    T = len(x)
+    hands = [frame_fits[f"{side}_hand"][0].hand_pose if f"{side}_hand" in frame_fits else np.zeros((T, 45)) for side in ("left", "right")]
+    fit = mosh.FrameFit(x[:, :3], np.concatenate([x[:, 3:66]] + hands, 1), x[:, 66:69], rms, visible)
+    return (fit, betas), (names, pfit, _nearest_vertex(shaped, pfit.placement)), set(unknown)
 
 
 FIT_HANDS = register(

@@ -76,7 +76,10 @@ def _table(src, name: str) -> pd.DataFrame:
 
 
 def _meshes(df: pd.DataFrame, side: str) -> np.ndarray:
-    """Vertices (T, V, 3) metres of body_pose rows of one hand (rows in frame order)."""
+    """Vertices (T, V, 3) metres of body_pose rows of one hand (rows in frame order); for
+    side "body", the body component's vertices of :class:`BodyModel` (the hands are scored on their own)."""
+    if side == "body":
+        return _body_meshes(df)
     hand = _hand(side)
     go = torch.tensor(np.stack(df["global_orient"].to_numpy()), dtype=torch.float64)
     hp = torch.tensor(np.stack(df["pose"].to_numpy()), dtype=torch.float64)
@@ -84,6 +87,24 @@ def _meshes(df: pd.DataFrame, side: str) -> np.ndarray:
     be = torch.tensor(np.stack(df["betas"].to_numpy()), dtype=torch.float64)
     with torch.no_grad():
         return hand(go, hp, tr, be).vertices.numpy()
+
+
+def _body_meshes(df: pd.DataFrame, batch: int = 256) -> np.ndarray:
+    from grabdata.models.body import BodyModel
+
+    if "body" not in _HANDS:
+        _HANDS["body"] = BodyModel(dtype=torch.float64)
+    body = _HANDS["body"]
+    keep = (body.component == 0).numpy()
+    cols = {c: torch.tensor(np.stack(df[c].to_numpy()), dtype=torch.float64) for c in ("global_orient", "pose", "transl", "betas")}
+    out = []
+    with torch.no_grad():
+        for i in range(0, len(df), batch):
+            s = slice(i, i + batch)
+            p = cols["pose"][s]
+            v = body(cols["global_orient"][s], p[:, :63], p[:, 63:108], p[:, 108:153], cols["transl"][s], cols["betas"][s]).vertices
+            out.append(v.numpy()[:, keep])
+    return np.concatenate(out) if out else np.zeros((0, int(keep.sum()), 3))
 
 
 _HANDS: dict[str, object] = {}

@@ -164,27 +164,13 @@ class ShapedHand:
         """
         B = x.shape[0]
         J = self.j_rest
-        Rg, tg = _world_joints(axis_angle_to_matrix(x[:, :48].reshape(B, 16, 3)), J)
+        Rg, tg = world_joints(axis_angle_to_matrix(x[:, :48].reshape(B, 16, 3)), J, PARENTS)
         shift = tg - torch.einsum("bjik,jk->bji", Rg, J)
         w = self.weights if vertices is None else self.weights[vertices]
         v = self.v_shaped if vertices is None else self.v_shaped[vertices]
         Rb = torch.einsum("sj,bjik->bsik", w, Rg)
         sb = torch.einsum("sj,bji->bsi", w, shift)
         return torch.einsum("bsik,sk->bsi", Rb, v) + sb + x[:, None, 48:51]
-
-
-def _world_joints(R: torch.Tensor, J: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Forward kinematics of the hand's tree: local rotations R (B, 16, 3, 3) and rest joints J (16, 3)
-    → world rotations Rg (B, 16, 3, 3) and joint positions (B, 16, 3), before translation
-    (column vectors, ``G_j = G_parent @ [R_j | J_j - J_parent]``, as :func:`grabdata.models.lbs.forward_kinematics`).
-    Written without in-place ops so that ``torch.func`` transforms it."""
-    B = R.shape[0]
-    Rg, tg = [R[:, 0]], [J[0].expand(B, 3)]
-    for j in range(1, 16):
-        p = PARENTS[j]
-        Rg.append(Rg[p] @ R[:, j])
-        tg.append(tg[p] + torch.einsum("bij,j->bi", Rg[p], J[j] - J[p]))
-    return torch.stack(Rg, 1), torch.stack(tg, 1)
 
 
 def _face_point(tri: torch.Tensor, bary: torch.Tensor, offset: torch.Tensor) -> torch.Tensor:
@@ -338,60 +324,89 @@ def _right_jacobian(aa: torch.Tensor) -> torch.Tensor:
     return eye - c1[..., None, None] * K + c2[..., None, None] * (K @ K)
 
 
-def _descendants() -> torch.Tensor:
-    """D (16, 16) float64: D[k, j] = 1 when joint k is j or one of its ancestors."""
-    D = torch.zeros(16, 16, dtype=torch.float64)
-    for j in range(16):
+def descendants(parents) -> torch.Tensor:
+    """D (J, J) float64 of a kinematic tree: D[k, j] = 1 when joint k is j or one of its ancestors."""
+    J = len(parents)
+    D = torch.zeros(J, J, dtype=torch.float64)
+    for j in range(J):
         k = j
         while k >= 0:
             D[k, j] = 1.0
-            k = PARENTS[k]
+            k = parents[k]
     return D
 
 
-_DESC = _descendants()
+_DESC = descendants(PARENTS)
 
 
-def skinned_with_jacobian(shaped: ShapedHand, x: torch.Tensor, vertices: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Posed vertices and their analytic Jacobian.
+def world_joints(R: torch.Tensor, J: torch.Tensor, parents) -> tuple[torch.Tensor, torch.Tensor]:
+    """Forward kinematics of any tree: local rotations R (B, J, 3, 3), rest joints J (J, 3), parents (J,)
+    → world rotations Rg (B, J, 3, 3) and joint positions (B, J, 3), before translation (column
+    vectors, ``G_j = G_parent @ [R_j | J_j - J_parent]``, as :func:`grabdata.models.lbs.forward_kinematics`).
+    Written without in-place ops so that ``torch.func`` transforms it."""
+    B = R.shape[0]
+    Rg, tg = [R[:, 0]], [J[0].expand(B, 3)]
+    for j in range(1, len(parents)):
+        p = parents[j]
+        Rg.append(Rg[p] @ R[:, j])
+        tg.append(tg[p] + torch.einsum("bij,j->bi", Rg[p], J[j] - J[p]))
+    return torch.stack(Rg, 1), torch.stack(tg, 1)
 
-    x: (B, 51) float64 (global orient, hand pose, transl); vertices: (S,) int64.
-    Returns v (B, S, 3) metres and dv (B, S, 3, 51), metres per radian / per metre.
-    A vertex ``v' = sum_j w_j p_j``, ``p_j = Rg_j (v - J_j) + o_j + transl``;
-    turning joint k by ``dθ`` spins its subtree at the world angular velocity
-    ``Rg_k Jr(θ_k) dθ`` about its world position ``o_k``, so
+
+def skin_with_jacobian(pose: torch.Tensor, transl: torch.Tensor, j_rest: torch.Tensor, weights: torch.Tensor,
+                       rest: torch.Tensor, parents, desc: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Linear-blend-skinned vertices of any tree and their analytic Jacobian.
+
+    pose: (B, J, 3) axis-angles (joint 0 the global orientation); transl (B, 3)
+    metres; j_rest (J, 3); weights (S, J) and rest (S, 3) of the S vertices;
+    desc: :func:`descendants` of ``parents``. Returns v (B, S, 3) metres and
+    dv (B, S, 3, 3 J + 3), per radian of each axis-angle component then per
+    metre of translation. A vertex ``v' = sum_j w_j p_j``, ``p_j = Rg_j (v - J_j)
+    + o_j + transl``; turning joint k by ``dθ`` spins its subtree at the world
+    angular velocity ``Rg_k Jr(θ_k) dθ`` about its world position ``o_k``, so
     ``dv'/dθ_k = (Rg_k Jr(θ_k))^T-columns × (P_k - W_k o_k)`` with ``W_k``,
     ``P_k`` the weight and weighted points of the joints below k (k included).
     """
-    B = x.shape[0]
-    pose = x[:, :48].reshape(B, 16, 3)
+    B, NJ = pose.shape[:2]
+    S = rest.shape[0]
     Jr = _right_jacobian(pose)
-    J = shaped.j_rest
-    Rg, o = _world_joints(axis_angle_to_matrix(pose), J)
-    A = Rg @ Jr  # (B, 16, 3, 3): column i = world angular velocity per unit θ_k,i
-    w = shaped.weights[vertices]  # (S, 16)
-    rest = shaped.v_shaped[vertices]
-    pj = torch.einsum("bjik,sjk->bsji", Rg, rest[:, None] - J[None]) + o[:, None]  # (B, S, 16, 3)
-    v = torch.einsum("sj,bsji->bsi", w, pj)
-    WD = w[:, None, :] * _DESC[None]  # (S, 16 k, 16 j)
+    Rg, o = world_joints(axis_angle_to_matrix(pose), j_rest, parents)
+    A = Rg @ Jr  # (B, J, 3, 3): column i = world angular velocity per unit θ_k,i
+    pj = torch.einsum("bjik,sjk->bsji", Rg, rest[:, None] - j_rest[None]) + o[:, None]  # (B, S, J, 3)
+    v = torch.einsum("sj,bsji->bsi", weights, pj)
+    WD = weights[:, None, :] * desc[None]  # (S, J k, J j)
     P = torch.einsum("skj,bsjc->bskc", WD, pj)
-    q = P - WD.sum(-1)[None, :, :, None] * o[:, None]  # (B, S, 16, 3)
-    At = A.transpose(-1, -2)  # (B, 16, 3 i, 3 c)
-    dv = torch.linalg.cross(At[:, None].expand(B, len(vertices), 16, 3, 3), q[:, :, :, None, :].expand(B, len(vertices), 16, 3, 3), dim=-1)
-    dv = dv.reshape(B, len(vertices), 48, 3).transpose(-1, -2)  # (B, S, 3, 48)
-    eye = torch.eye(3, dtype=x.dtype).expand(B, len(vertices), 3, 3)
-    return v + x[:, None, 48:51], torch.cat([dv, eye], -1)
+    q = P - WD.sum(-1)[None, :, :, None] * o[:, None]  # (B, S, J, 3)
+    At = A.transpose(-1, -2)  # (B, J, 3 i, 3 c)
+    dv = torch.linalg.cross(At[:, None].expand(B, S, NJ, 3, 3), q[:, :, :, None, :].expand(B, S, NJ, 3, 3), dim=-1)
+    dv = dv.reshape(B, S, 3 * NJ, 3).transpose(-1, -2)  # (B, S, 3, 3 J)
+    eye = torch.eye(3, dtype=pose.dtype).expand(B, S, 3, 3)
+    return v + transl[:, None], torch.cat([dv, eye], -1)
+
+
+def skinned_with_jacobian(shaped: ShapedHand, x: torch.Tensor, vertices: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Posed hand vertices and their analytic Jacobian (:func:`skin_with_jacobian`).
+
+    x: (B, 51) float64 (global orient, hand pose, transl); vertices: (S,) int64.
+    Returns v (B, S, 3) metres and dv (B, S, 3, 51), metres per radian / per metre.
+    """
+    B = x.shape[0]
+    return skin_with_jacobian(x[:, :48].reshape(B, 16, 3), x[:, 48:51], shaped.j_rest, shaped.weights[vertices],
+                              shaped.v_shaped[vertices], PARENTS, _DESC)
 
 
 def markers_with_jacobian(shaped: ShapedHand, placement: Placement, x: torch.Tensor):
-    """Marker centres and Jacobians: x (B, 51) → (m (B, M, 3), dm/dx (B, M, 3, 51), corners (B, M, 3, 3)).
+    """Marker centres and Jacobians: x (B, N) → (m (B, M, 3), dm/dx (B, M, 3, N), corners (B, M, 3, 3)).
+
+    N = 51 for a :class:`ShapedHand`; any shaped model with a
+    ``skin_with_jacobian(x, vertices)`` method (the body's) works the same way.
 
     corners are the posed face corners (rows), whose differences are the
     derivatives of a marker by its barycentric weights.
     """
     corners = shaped.faces[torch.as_tensor(placement.face)]
     uniq, inv = torch.unique(corners.reshape(-1), return_inverse=True)
-    v, dv = skinned_with_jacobian(shaped, x, uniq)
+    v, dv = shaped.skin_with_jacobian(x, uniq) if hasattr(shaped, "skin_with_jacobian") else skinned_with_jacobian(shaped, x, uniq)
     B, M = x.shape[0], len(placement.face)
     tri = v[:, inv].reshape(B, M, 3, 3)
     dtri = dv[:, inv].reshape(B, M, 3, 3, -1)  # (B, M, corner, xyz, N)

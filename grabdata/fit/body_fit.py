@@ -1,0 +1,295 @@
+"""MoSh-style fitting of the whole body (:class:`~grabdata.models.body.BodyModel`) to its 45 markers: stage I and stage II.
+
+The same two stages as the hands (:mod:`grabdata.fit.mosh`, GRAB S.8), on the
+body's 22 body joints: the body markers ride the body component, whose skin
+follows the body joints only, so the finger poses do not enter (they come from
+the hand fits). Per frame the unknowns are ``x = (global_orient 3, body_pose
+63, transl 3)`` (:data:`NXB` = 69), in the model's own frame convention (the
+capture's z-up world is folded into ``global_orient`` and ``transl``, as
+:func:`grabdata.models.body.y_up_to_z_up` does).
+
+* Stage II (:func:`fit_body_frames`): batched Levenberg-Marquardt over chunks
+  of frames, each warm-started from the last frame solved and, for the root,
+  from a rigid fit of the torso markers; data term at 1 mm
+  (:data:`~grabdata.fit.mosh.MARKER_SIGMA`), a Gaussian prior of
+  :data:`BODY_PRIOR_SIGMA` on every body joint's rotation and a tracking term
+  (:data:`TRACK_SIGMA`) towards the last frame solved; Jacobians by
+  forward-mode autograd (analytic, :func:`grabdata.fit.mosh.skin_with_jacobian` on the body's tree).
+* Stage I (:func:`fit_body_placement`): the markers' latent placement on the
+  shaped rest mesh (barycentric slides within their faces, then a
+  re-projection onto the mesh), jointly with the poses of 12 frames, a
+  placement prior keeping each marker near its start.
+
+Everything is float64 with fixed iteration counts under
+:func:`grabdata.determinism.torch_fixed`: the same input gives the same bytes.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from grabdata.determinism import torch_fixed
+from grabdata.fit import mosh
+from grabdata.fit.rigid import kabsch
+from grabdata.models.body import NUM_BODY_JOINTS, PARENTS, BodyModel
+from grabdata.models.lbs import axis_angle_to_matrix
+
+__all__ = ["MIN_BODY_MARKERS", "NXB", "BODY_PRIOR_SIGMA", "ShapedBody", "body_markers", "fit_body_frames", "fit_body_placement"]
+
+#: Unknowns per frame: global orient 3, 21 body joints × 3, translation 3.
+NXB = 3 + 3 * (NUM_BODY_JOINTS - 1) + 3
+#: One sigma (radians) of the Gaussian prior on each body joint's axis-angle, about the rest (T-) pose:
+#: weak, it only settles the twists the markers leave free (upper arm, forearm).
+BODY_PRIOR_SIGMA = 1.0
+#: Stage II tracking: one sigma (radians) of a body joint's change from the last frame solved.
+#: Loose against the markers (1 mm on a 0.5 m limb is 0.002 rad); it holds the joints whose
+#: markers are all missing in a frame where they were.
+TRACK_SIGMA = 0.2
+#: Fewer visible body markers than this in a sequence: no body fit.
+MIN_BODY_MARKERS = 10
+#: Joints whose markers give the rigid start of the root: pelvis, spine, neck, head, hips, collars.
+TORSO_JOINTS = (0, 1, 2, 3, 6, 9, 12, 13, 14, 15)
+_BP = tuple(PARENTS[:NUM_BODY_JOINTS])
+_DESC = mosh.descendants(_BP)
+
+
+class ShapedBody:
+    """A :class:`BodyModel` with known betas, reduced to its body joints (float64 torch buffers).
+
+    State: v_shaped (V, 3) metres; j_rest (22, 3) metres; weights (V, 22) (the
+    body joints' columns: the body component's skin uses no others); faces
+    (F, 3) int64; owner (V,) int64, each vertex's most weighted joint.
+    """
+
+    def __init__(self, model: BodyModel, betas):
+        f64 = torch.float64
+        betas = torch.as_tensor(np.asarray(betas, np.float64)).reshape(1, -1)
+        v, j = model._shaped(betas.to(model.dtype), 1)
+        self.betas = betas[0].numpy().copy()
+        self.v_shaped = v[0].to(f64)
+        self.j_rest = j[0, :NUM_BODY_JOINTS].to(f64)
+        # Joints below the body ones (jaw, eyes, fingers) are not fitted here: at
+        # rest rotation a joint moves its skin exactly as its parent does, so
+        # their weights fold into their nearest body ancestor (the head, the wrists).
+        W = model.weights.to(f64).clone()
+        for k in range(len(PARENTS) - 1, NUM_BODY_JOINTS - 1, -1):
+            W[:, PARENTS[k]] += W[:, k]
+        self.weights = W[:, :NUM_BODY_JOINTS]
+        self.faces = model.faces.clone()
+        self.owner = model.weights.argmax(1)
+
+    def skin(self, x: torch.Tensor, vertices: torch.Tensor | None = None) -> torch.Tensor:
+        """Posed body-component vertices: x (B, 69) → (B, S, 3) metres (vertices: (S,) int64, default all)."""
+        B = x.shape[0]
+        J = self.j_rest
+        Rg, tg = mosh.world_joints(axis_angle_to_matrix(x[:, :66].reshape(B, NUM_BODY_JOINTS, 3)), J, _BP)
+        shift = tg - torch.einsum("bjik,jk->bji", Rg, J)
+        w = self.weights if vertices is None else self.weights[vertices]
+        v = self.v_shaped if vertices is None else self.v_shaped[vertices]
+        return torch.einsum("sj,bjik,sk->bsi", w, Rg, v) + torch.einsum("sj,bji->bsi", w, shift) + x[:, None, 66:69]
+
+    def skin_with_jacobian(self, x: torch.Tensor, vertices: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Posed vertices (B, S, 3) and their analytic Jacobian (B, S, 3, 69) (:func:`grabdata.fit.mosh.skin_with_jacobian`)."""
+        B = x.shape[0]
+        return mosh.skin_with_jacobian(x[:, :66].reshape(B, NUM_BODY_JOINTS, 3), x[:, 66:69], self.j_rest,
+                                       self.weights[vertices], self.v_shaped[vertices], _BP, _DESC)
+
+
+def body_markers(shaped: ShapedBody, placement: mosh.Placement, x: torch.Tensor) -> torch.Tensor:
+    """Marker centres of posed bodies: x (B, 69) → (B, M, 3) float64, metres."""
+    corners = shaped.faces[torch.as_tensor(placement.face)]
+    uniq, inv = torch.unique(corners.reshape(-1), return_inverse=True)
+    tri = shaped.skin(x, uniq)[:, inv.reshape(-1)].reshape(x.shape[0], -1, 3, 3)
+    return mosh._face_point(tri, torch.as_tensor(placement.barycentric), torch.as_tensor(placement.offset, dtype=torch.float64))
+
+
+def _markers_and_jacobian(shaped: ShapedBody, placement: mosh.Placement, x: torch.Tensor):
+    """(m (B, M, 3), dm/dx (B, M, 3, 69), posed face corners (B, M, 3, 3)), analytic."""
+    return mosh.markers_with_jacobian(shaped, placement, x)
+
+
+class _BodyFrames:
+    """Gauss-Newton system of B independent body frames (state: observations, mask, weights, optional tracking target)."""
+
+    def __init__(self, shaped: ShapedBody, placement: mosh.Placement, obs: torch.Tensor, mask: torch.Tensor, prior_sigma: float,
+                 target: torch.Tensor | None = None, track_sigma: float = TRACK_SIGMA):
+        self.shaped, self.placement, self.obs = shaped, placement, obs
+        self.w = mask[..., None].double() / mosh.MARKER_SIGMA
+        self.ps = 1.0 / prior_sigma
+        self.target, self.ts = target, 1.0 / track_sigma
+
+    def _extra(self, x: torch.Tensor):
+        """Prior (and tracking) residuals on the body joints: (B, n) values and their (B, 63) diagonal Jacobian."""
+        r = [x[:, 3:66] * self.ps]
+        d = [torch.full_like(x[:, 3:66], self.ps)]
+        if self.target is not None:
+            r.append((x[:, 3:66] - self.target[:, 3:66]) * self.ts)
+            d.append(torch.full_like(x[:, 3:66], self.ts))
+        return r, d
+
+    def cost(self, x: torch.Tensor) -> torch.Tensor:
+        r = ((body_markers(self.shaped, self.placement, x) - self.obs) * self.w).reshape(len(x), -1)
+        return (r * r).sum(1) + sum((e * e).sum(1) for e in self._extra(x)[0])
+
+    def system(self, x: torch.Tensor):
+        B = len(x)
+        m, dm, _ = _markers_and_jacobian(self.shaped, self.placement, x)
+        r = ((m - self.obs) * self.w).reshape(B, -1)
+        J = (dm * self.w[..., None]).reshape(B, -1, NXB)
+        H = J.transpose(1, 2) @ J
+        g = (J.transpose(1, 2) @ r[..., None])[..., 0]
+        diag = torch.zeros(B, NXB, dtype=x.dtype)
+        extra, dextra = self._extra(x)
+        for e, de in zip(extra, dextra):
+            diag[:, 3:66] += de * de
+            g[:, 3:66] += de * e
+        cost = (r * r).sum(1) + sum((e * e).sum(1) for e in extra)
+        return cost, g, H + torch.diag_embed(diag)
+
+
+def _torso_columns(shaped: ShapedBody, placement: mosh.Placement) -> np.ndarray:
+    corners = shaped.faces[torch.as_tensor(placement.face)][:, 0]
+    return np.flatnonzero(np.isin(shaped.owner[corners].numpy(), TORSO_JOINTS))
+
+
+def _rigid_start(shaped: ShapedBody, placement: mosh.Placement, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Root start per frame from the torso markers: (global_orient (T, 3), transl (T, 3), ok (T,) bool)."""
+    from scipy.spatial.transform import Rotation
+
+    cols = _torso_columns(shaped, placement)
+    rest = body_markers(shaped, placement, torch.zeros(1, NXB, dtype=torch.float64))[0].numpy()[cols]
+    o = obs[:, cols]
+    w = np.isfinite(o).all(-1).astype(np.float64)
+    T = len(obs)
+    R, t, _ = kabsch(np.broadcast_to(rest, (T,) + rest.shape), np.nan_to_num(o), w)
+    ok = np.isfinite(R).all((1, 2)) & np.isfinite(t).all(1)
+    go = np.zeros((T, 3))
+    go[ok] = Rotation.from_matrix(R[ok]).as_rotvec()
+    # the model rotates about its root joint (pelvis), then adds transl
+    j0 = shaped.j_rest[0].numpy()
+    tr = np.where(ok[:, None], t + np.einsum("tij,j->ti", np.nan_to_num(R), j0) - j0, 0.0)
+    return go, tr, ok
+
+
+def fit_body_frames(shaped: ShapedBody, placement: mosh.Placement, points, *, chunk: int = 8, iterations: int = 10,
+                    first_iterations: int = 40, prior_sigma: float = BODY_PRIOR_SIGMA) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Stage II for the body: every frame's pose from its markers.
+
+    shaped: the body with its betas. placement: the M markers' placement on its
+    mesh. points: (T, M, 3) float metres, NaN missing. Frames are solved in
+    chunks of ``chunk`` (``first_iterations`` LM iterations for the first frame,
+    ``iterations`` for the chunks after it), each started from the last frame solved with
+    the root from the torso markers' rigid fit; the first frame is solved alone. Returns (x (T, 69) float64,
+    rms (T,) metres, NaN with no marker seen; visible (T,) int).
+    """
+    M = len(placement.face)
+    obs_np = mosh._check_points(points, M)
+    T = len(obs_np)
+    mask_np = np.isfinite(obs_np).all(-1)
+    with torch_fixed():
+        go0, tr0, ok = _rigid_start(shaped, placement, obs_np)
+        obs, mask = torch.from_numpy(np.nan_to_num(obs_np)), torch.from_numpy(mask_np)
+        x_all = torch.zeros(T, NXB, dtype=torch.float64)
+        prev = torch.zeros(NXB, dtype=torch.float64)
+        starts = [0] + list(range(1, T, chunk))  # the first frame alone (from the rest pose: many iterations), then chunks
+        for s, e in zip(starts, starts[1:] + [T]):
+            x0 = prev.expand(e - s, NXB).clone()
+            sel = torch.from_numpy(ok[s:e])
+            x0[sel, :3] = torch.from_numpy(go0[s:e][ok[s:e]])
+            x0[sel, 66:] = torch.from_numpy(tr0[s:e][ok[s:e]])
+            target = None if s == 0 else prev.expand(e - s, NXB)
+            prob = _BodyFrames(shaped, placement, obs[s:e], mask[s:e], prior_sigma, target)
+            x = mosh._lm(prob.system, prob.cost, x0, first_iterations if s == 0 else iterations)
+            x_all[s:e] = x
+            prev = x[-1]
+        pred = body_markers(shaped, placement, x_all).numpy()
+    x = x_all.numpy()
+    d2 = np.where(mask_np, ((pred - np.nan_to_num(obs_np)) ** 2).sum(-1), 0.0)
+    n = mask_np.sum(1)
+    return x, np.where(n > 0, np.sqrt(d2.sum(1) / np.maximum(n, 1)), np.nan), n
+
+
+def fit_body_placement(shaped: ShapedBody, points, init: mosh.Placement, *, n_frames: int = 12, seed: int = 0, rounds: int = 3,
+                       iterations: int = 20, placement_sigma: float = mosh.PLACEMENT_SIGMA,
+                       prior_sigma: float = BODY_PRIOR_SIGMA) -> mosh.PlacementFit:
+    """Stage I for the body: the latent marker placement, jointly with the poses of ``n_frames`` frames.
+
+    points: (T, M, 3) float metres, NaN missing; init: the starting placement
+    (its offsets are kept); the frames are picked by :func:`grabdata.fit.mosh.pick_frames`
+    with ``seed``. Each of ``rounds`` rounds runs ``iterations`` LM iterations on
+    (K poses, 2 M barycentric coordinates) and re-projects the markers onto the
+    rest mesh. Returns a :class:`~grabdata.fit.mosh.PlacementFit` (poses (K, 69)).
+    """
+    M = len(init.face)
+    obs_all = mosh._check_points(points, M)
+    frames = mosh.pick_frames(np.isfinite(obs_all).all(-1), n_frames, seed)
+    obs_np = obs_all[frames]
+    K = len(frames)
+    mask_np = np.isfinite(obs_np).all(-1)
+    faces_np, vrest = shaped.faces.numpy(), shaped.v_shaped.numpy()
+    anchor = torch.from_numpy(mosh.rest_markers(shaped, init))
+    offset = torch.as_tensor(init.offset, dtype=torch.float64)
+    placement = init
+    n_pose = K * NXB
+    with torch_fixed():
+        x = torch.from_numpy(fit_body_frames(shaped, init, obs_np, chunk=K, first_iterations=20)[0])
+        obs, mask = torch.from_numpy(np.nan_to_num(obs_np)), torch.from_numpy(mask_np)
+        w = mask[..., None].double() / mosh.MARKER_SIGMA
+        ps = 1.0 / prior_sigma
+        for _ in range(rounds):
+            rest_tri = shaped.v_shaped[shaped.faces[torch.as_tensor(placement.face)]]
+            face = placement.face
+
+            def split(z):
+                uv = z[n_pose:].reshape(M, 2)
+                return z[:n_pose].reshape(K, NXB), torch.cat([1 - uv.sum(1, keepdim=True), uv], 1)
+
+            def terms(xp, bary):
+                pl = mosh.Placement(face, bary.numpy(), init.offset)
+                keep = (mosh._face_point(rest_tri, bary, offset) - anchor) / placement_sigma
+                return pl, keep
+
+            def cost(zb):
+                xp, bary = split(zb[0])
+                pl, keep = terms(xp, bary)
+                r = (body_markers(shaped, pl, xp) - obs) * w
+                return ((r * r).sum() + ((xp[:, 3:66] * ps) ** 2).sum() + (keep * keep).sum())[None]
+
+            def system(zb):
+                xp, bary = split(zb[0])
+                pl, keep = terms(xp, bary)
+                m, dm, tri = _markers_and_jacobian(shaped, pl, xp)
+                r = ((m - obs) * w).reshape(-1)
+                Jx = dm * w[..., None]  # (K, M, 3, 69)
+                duv = torch.stack([tri[:, :, 1] - tri[:, :, 0], tri[:, :, 2] - tri[:, :, 0]], -1) * w[..., None]  # (K, M, 3, 2)
+                J = torch.zeros(K, M * 3, n_pose + 2 * M, dtype=torch.float64)
+                for k in range(K):
+                    J[k, :, k * NXB:(k + 1) * NXB] = Jx[k].reshape(M * 3, NXB)
+                eye = torch.eye(M, dtype=torch.float64)
+                J[:, :, n_pose:] = (duv[:, :, :, None, :] * eye[None, :, None, :, None]).reshape(K, M * 3, 2 * M)
+                J = J.reshape(K * M * 3, -1)
+                H, g = J.T @ J, J.T @ r
+                idx = (torch.arange(K)[:, None] * NXB + 3 + torch.arange(63)[None]).reshape(-1)
+                H[idx, idx] += ps**2
+                g[idx] += ps**2 * xp[:, 3:66].reshape(-1)
+                dk = torch.stack([rest_tri[:, 1] - rest_tri[:, 0], rest_tri[:, 2] - rest_tri[:, 0]], -1) / placement_sigma  # (M, 3, 2)
+                blk = dk.transpose(1, 2) @ dk
+                for mm in range(M):
+                    sl = slice(n_pose + 2 * mm, n_pose + 2 * mm + 2)
+                    H[sl, sl] += blk[mm]
+                    g[sl] += dk[mm].T @ keep[mm]
+                c = (r * r).sum() + ((xp[:, 3:66] * ps) ** 2).sum() + (keep * keep).sum()
+                return c[None], g[None], H[None]
+
+            z = torch.cat([x.reshape(-1), torch.as_tensor(placement.barycentric[:, 1:]).reshape(-1)])[None]
+            z = mosh._lm(system, cost, z, iterations)[0]
+            x, bary_t = split(z)
+            surf = np.einsum("mk,mkc->mc", bary_t.numpy(), vrest[faces_np[placement.face]])
+            f, b, _ = mosh.closest_points_on_mesh(surf, vrest, faces_np)
+            placement = mosh.Placement(f, b, init.offset.copy())
+        prob = _BodyFrames(shaped, placement, obs, mask, prior_sigma)
+        x = mosh._lm(prob.system, prob.cost, x, 3)
+        pred = body_markers(shaped, placement, x).numpy()
+    d2 = ((pred - obs_np) ** 2).sum(-1)[mask_np]
+    return mosh.PlacementFit(placement, mosh.rest_markers(shaped, placement), frames, x.numpy(), float(np.sqrt(d2.mean())))

@@ -1,0 +1,102 @@
+"""Whole-body MoSh-style fitting: the body's skinning and Jacobian against BodyModel, stage II and stage I on synthetic markers, the fit_hands stage's body rows."""
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+
+from grabdata.capture.body import body_marker_set
+from grabdata.fit import body_fit as bf
+from grabdata.fit import mosh
+from grabdata.fit.metrics import latent_marker_error, vertex_to_vertex
+from grabdata.models.body import BodyModel
+
+BETAS = np.array([0.5, -0.3, 0.2, 0.0, 0.1, 0.0, 0.0, 0.0, 0.0, 0.0])
+
+
+@pytest.fixture(scope="module")
+def body():
+    return BodyModel(dtype=torch.float64)
+
+
+@pytest.fixture(scope="module")
+def scene(body):
+    """40 frames of a smooth body motion standing in a z-up world, its clean markers and true placement."""
+    ms = body_marker_set(BETAS)
+    shaped = bf.ShapedBody(body, BETAS)
+    placement = mosh.Placement(ms.face, ms.barycentric, ms.offset)
+    rng = np.random.default_rng(0)
+    T = 40
+    s = np.linspace(0, 1, T)[:, None]
+    pose = 0.12 * rng.normal(size=(1, 63)) * np.sin(2 * s + rng.uniform(0, 6, 63))
+    go = np.tile([np.pi / 2, 0.0, 0.0], (T, 1)) + 0.1 * s  # y-up model frame stood up in z-up
+    tr = np.stack([0.2 * s[:, 0], np.zeros(T), np.full(T, 1.0)], 1)
+    x = np.concatenate([go, pose, tr], 1)
+    with torch.no_grad():
+        points = bf.body_markers(shaped, placement, torch.from_numpy(x)).numpy()
+    return ms, shaped, placement, x, points
+
+
+def test_skinning_and_jacobian_match_the_body_model(body, scene):
+    ms, shaped, placement, x, _ = scene
+    with torch.no_grad():
+        out = body(torch.from_numpy(x[:, :3]), torch.from_numpy(x[:, 3:66]), transl=torch.from_numpy(x[:, 66:]),
+                   betas=torch.from_numpy(np.tile(BETAS, (len(x), 1))))
+    keep = (body.component == 0).numpy()
+    mine = shaped.skin(torch.from_numpy(x)).numpy()
+    np.testing.assert_allclose(mine[:, keep], out.vertices.numpy()[:, keep], atol=1e-10)
+    xt = torch.from_numpy(x[::10].copy())
+    _, dm, _ = mosh.markers_with_jacobian(shaped, placement, xt)
+    auto = torch.func.vmap(torch.func.jacfwd(lambda xi: bf.body_markers(shaped, placement, xi[None])[0]))(xt)
+    np.testing.assert_allclose(dm.numpy(), auto.numpy(), atol=1e-8)
+
+
+def test_stage_ii_recovers_the_body_from_noisy_markers_deterministically(scene):
+    ms, shaped, placement, x, points = scene
+    rng = np.random.default_rng(1)
+    noisy = points + rng.normal(scale=0.001, size=points.shape)
+    for t in range(len(noisy)):
+        noisy[t, rng.choice(len(ms.names), 3, replace=False)] = np.nan
+    fit, rms, visible = bf.fit_body_frames(shaped, placement, noisy)
+    with torch.no_grad():
+        v_fit = shaped.skin(torch.from_numpy(fit)).numpy()
+        v_true = shaped.skin(torch.from_numpy(x)).numpy()
+    err = vertex_to_vertex(v_fit, v_true)
+    assert np.median(err) < 6.0, err
+    assert (visible == len(ms.names) - 3).all() and np.nanmedian(rms) < 0.002
+    again, _, _ = bf.fit_body_frames(shaped, placement, noisy)
+    assert again.tobytes() == fit.tobytes()
+
+
+def test_stage_i_moves_the_markers_towards_their_true_places(scene):
+    ms, shaped, placement, x, points = scene
+    noisy = points + np.random.default_rng(2).normal(scale=0.001, size=points.shape)
+    init = mosh.random_ring_placement(shaped.faces.numpy(), ms.vertex, ms.offset, np.random.default_rng(3))
+    start = latent_marker_error(mosh.rest_markers(shaped, init), ms.rest)
+    fit = bf.fit_body_placement(shaped, noisy, init, rounds=2, iterations=15)
+    err = latent_marker_error(fit.rest, ms.rest)
+    assert np.median(err) < np.median(start) and len(fit.frames) == 12 and fit.poses.shape == (12, bf.NXB)
+
+
+def test_fit_hands_stage_writes_body_rows_where_body_markers_exist(scene, tmp_path):
+    from grabdata.io.c3d_writer import write_c3d
+    from grabdata.pipeline.executors import LocalExecutor
+    from grabdata.pipeline.runner import run_stage
+    from grabdata.store import Store
+
+    ms, shaped, placement, x, points = scene
+    path = tmp_path / "s1" / "mug_lift_1.c3d"
+    path.parent.mkdir()
+    write_c3d(path, points * 1000, [f"s1:{n}" for n in ms.names], 60.0)
+    store = Store(tmp_path / "root")
+    run_stage("ingest", store, {"sources": [str(path)]}, executor=LocalExecutor(1), progress=False)
+    report = run_stage("fit_hands", store, {"init": "nominal"}, executor=LocalExecutor(1), progress=False)
+    assert report.ran == ["s1_mug_lift_1"], report.failed
+    notes = report.notes["s1_mug_lift_1"]
+    assert any("mean body shape" in n for n in notes) and any("right_hand: fewer than 3" in n for n in notes)
+    bp = pd.read_parquet(tmp_path / "root" / "body_pose")
+    assert set(bp["model"].astype(str)) == {"body"} and len(bp) == len(x)
+    assert {len(p) for p in bp["pose"]} == {153}
+    mp = pd.read_parquet(tmp_path / "root" / "marker_placement")
+    assert set(mp["model"].astype(str)) == {"body"} and len(mp) == len(ms.names)
+    assert store.validate() == []
