@@ -324,12 +324,12 @@ def _fit_body(m, unit, params, subject, seed, n_frames, subject_markers, frame_f
     from grabdata.capture.body import body_marker_set
     from grabdata.fit import body_fit
 
-    betas = _betas(params, subject, "body") if params.get("betas_root") else np.zeros(10)
-    nominal = body_marker_set(betas)
-    names = list(nominal.names)
+    names = list(body_marker_set(np.zeros(10)).names)  # the names do not depend on the shape
     cols, unknown = hand_columns(m.labels, subject, names)
     if sum(c >= 0 for c in cols) < body_fit.MIN_BODY_MARKERS:
         return None
+    betas = _betas(params, subject, "body") if params.get("betas_root") else np.zeros(10)
+    nominal = body_marker_set(betas)
     if not params.get("betas_root"):
         notes.append("body: no shape template (fit_hands.betas_root); the mean body shape is used")
     shaped = body_fit.ShapedBody(_body_model(), betas)
