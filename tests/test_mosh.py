@@ -166,7 +166,7 @@ def test_fitting_kinematics_match_the_model_library(hand, motion):
     shaped = mosh.ShapedHand(hand, BETAS)
     x = torch.from_numpy(motion[::15].copy())
     R = axis_angle_to_matrix(x[:, :48].reshape(-1, 16, 3))
-    Rg, joints = mosh._world_joints(R, shaped.j_rest)
+    Rg, joints = mosh.world_joints(R, shaped.j_rest, PARENTS)
     kin = forward_kinematics(R, shaped.j_rest.expand(len(x), 16, 3), PARENTS)
     np.testing.assert_allclose(joints.numpy(), kin.joints.numpy(), atol=1e-12)
     np.testing.assert_allclose(Rg.numpy(), kin.transforms[..., :3, :3].numpy(), atol=1e-12)
