@@ -62,6 +62,7 @@ _PRIMITIVES: dict[str, pa.DataType] = {
     "float32": pa.float32(),
     "float64": pa.float64(),
     "string": pa.string(),
+    "binary": pa.binary(),
 }
 _GENERIC = re.compile(r"^(?P<kind>list|fixed_size_list|dictionary)<(?P<args>.+)>$")
 
@@ -324,3 +325,12 @@ def migrate(table: pa.Table, tag: str, *, written_by: str | None = None, origin:
 def _markers_v1_to_v2(table: pa.Table) -> pa.Table:
     """markers v2 adds ``camera_mask``; v1 files never recorded it, so it is null (unknown)."""
     return table.append_column("camera_mask", pa.nulls(table.num_rows, pa.uint8()))
+
+
+@migration("contact", 1)
+def _contact_v1_to_v2(table: pa.Table) -> pa.Table:
+    """contact v2 adds ``ring_vertices`` and ``ring_removed`` (the S.7 ring filter); v1 never ran it, so both are null."""
+    t = pa.list_(pa.int32())
+    i = table.column_names.index("hand_vertices") + 1
+    table = table.add_column(i, "ring_vertices", pa.nulls(table.num_rows, t))
+    return table.add_column(i + 1, "ring_removed", pa.nulls(table.num_rows, t))

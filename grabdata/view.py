@@ -3,7 +3,9 @@
 The recording holds the markers on a ``frame`` timeline (occluded markers
 absent), coloured by the Vicon model they belong to; the objects' meshes moved
 by their ``object_pose`` and the hands posed from ``body_pose`` where the root
-has them (after fitting); and, with ``truth=``, the ground truth of a synthetic
+has them (after fitting), coloured per frame by contact and hand part (GRAB
+contact ids, :func:`grabdata.contact.export.part_colours`) where the root has a
+``contact`` table; and, with ``truth=``, the ground truth of a synthetic
 capture beside them under ``truth/``.
 """
 
@@ -25,20 +27,71 @@ TRUTH_HAND_COLOUR = (120, 200, 120)  # ground truth drawn green, beside the fit
 OBJECT_COLOUR = (90, 130, 200)
 
 
+def _contact(root: Path, sequence: str) -> dict | None:
+    """The sequence's contact rows as lists (frame, model, vertex ids, parts), or None without a contact table."""
+    from grabdata.io import parquet
+    from grabdata.query import find_table
+    from grabdata.errors import InputError
+
+    try:
+        path = find_table(root, sequence, "contact")
+    except InputError:
+        return None
+    cols = ["frame", "model", "object_vertices", "object_parts", "hand_vertices"]
+    return parquet.read_table(path, "contact", columns=cols).to_pydict()
+
+
+def _object_contact_colours(contact: dict, frames: np.ndarray, n: int) -> np.ndarray:
+    """(T, N, 3) uint8: OBJECT_COLOUR, and the touching part's colour on contacting vertices (either hand)."""
+    from grabdata.contact.export import part_colours
+
+    pos = {int(f): k for k, f in enumerate(frames)}
+    out = np.empty((len(frames), n, 3), np.uint8)
+    out[:] = OBJECT_COLOUR
+    pal = part_colours()
+    for f, v, p in zip(contact["frame"], contact["object_vertices"], contact["object_parts"]):
+        k = pos.get(int(f))
+        if k is not None and v:
+            out[k, np.asarray(v)] = pal[np.asarray(p)]
+    return out
+
+
+def _hand_contact_colours(contact: dict, model: str, frames: np.ndarray, parts: np.ndarray, base) -> np.ndarray:
+    """(T, V, 3) uint8: ``base`` skin, and each contacting hand vertex in its part's colour."""
+    from grabdata.contact.export import vertex_colours
+
+    pos = {int(f): k for k, f in enumerate(frames)}
+    mask = np.zeros((len(frames), len(parts)), bool)
+    for f, m, v in zip(contact["frame"], contact["model"], contact["hand_vertices"]):
+        k = pos.get(int(f))
+        if m == model and k is not None and v:
+            mask[k, np.asarray(v)] = True
+    return vertex_colours(base, mask, parts)
+
+
 def _add_geometry(rec: SequenceRecording, root: Path, sequence: str, times: np.ndarray, prefix: str, hand_colour) -> None:
+    """Objects and hands of one root; coloured by contact and part (GRAB ids) where the root has a contact table."""
     from grabdata.objects import get_object, list_objects
 
     known = set(list_objects())
+    contact = _contact(root, sequence)
     for track in object_tracks(root, sequence):
         if track.name not in known:
             continue
         obj = get_object(track.name)
         name = f"{prefix}{track.name}"
-        rec.static_mesh(name, obj.vertices.astype(np.float32), obj.faces.astype(np.int32), np.tile(np.array(OBJECT_COLOUR, np.uint8), (len(obj.vertices), 1)))
+        static_colours = None if contact is not None else np.tile(np.array(OBJECT_COLOUR, np.uint8), (len(obj.vertices), 1))
+        rec.static_mesh(name, obj.vertices.astype(np.float32), obj.faces.astype(np.int32), static_colours)
+        if contact is not None:
+            rec.vertex_colors(name, times[track.frames], _object_contact_colours(contact, track.frames, len(obj.vertices)),
+                              frames=track.frames)
         q = track.quaternion_wxyz
         rec.transforms(name, times[track.frames], track.translation, np.concatenate([q[:, 1:], q[:, :1]], axis=1), frames=track.frames)
     for hand in posed_hands(root, sequence):
-        colours = np.tile(np.array(hand_colour, np.uint8), (hand.vertices.shape[1], 1))
+        if contact is not None:
+            colours = _hand_contact_colours(contact, hand.model, hand.frames, hand.parts, hand_colour)
+        else:
+            colours = np.tile(np.array(hand_colour, np.uint8), (hand.vertices.shape[1], 1))
         rec.mesh_sequence(f"{prefix}{hand.model}", times[hand.frames], hand.vertices, hand.faces, colours, frames=hand.frames)
 
 

@@ -9,7 +9,10 @@
     >>> labels = contact_labels(d, s, hand.part_labels)   # binary, parts, S.4 correspondences
 
 :mod:`grabdata.contact.distance` measures, :mod:`grabdata.contact.labels`
-decides, :mod:`grabdata.contact.stage` writes the ``contact`` table.
+decides, :mod:`grabdata.contact.rings` applies GRAB's S.7 ring filter,
+:mod:`grabdata.contact.stage` writes the ``contact`` table (and a per-sequence
+MCAP, :mod:`grabdata.contact.export`), :mod:`grabdata.contact.stats` turns
+the tables into S.5 / Fig. S.1, S.2, S.9 / S.11 numbers and plots.
 """
 
 from grabdata.contact.distance import CONTACT_BAND, SurfaceDistance, hand_to_object, object_to_hand, to_object_frame

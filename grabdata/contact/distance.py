@@ -84,14 +84,18 @@ def to_object_frame(points: np.ndarray, rotation: np.ndarray, translation: np.nd
     return np.einsum("bji,bpj->bpi", R, p - t[:, None, :])
 
 
-def hand_to_object(object_sdf: ObjectSDF, points: np.ndarray, band: float = CONTACT_BAND, exact: bool = False) -> np.ndarray:
+def hand_to_object(object_sdf: ObjectSDF, points: np.ndarray, band: float = CONTACT_BAND, exact: bool = False,
+                   inside_band: float | None = None) -> np.ndarray:
     """Signed distance of points (hand vertices) to the object's surface.
 
     object_sdf: the object's grid (:func:`grabdata.objects.sdf.object_sdf`).
     points: (B, V, 3) float metres, **object frame** (see :func:`to_object_frame`).
-    band: metres; inside it the value is the exact distance, outside it the
-    grid's interpolation (sign right, magnitude off by up to
-    :data:`GRID_MARGIN` far from the surface). exact: brute force for every
+    band: metres; where the grid reads within it the value is the exact
+    distance, elsewhere the grid's interpolation (sign right, magnitude off
+    by up to :data:`GRID_MARGIN` far from the surface). inside_band: metres
+    (default ``band``), exact also where the grid reads between
+    ``-inside_band`` and ``-band`` (penetration depths; the contact stage
+    needs them deeper than its outside band). exact: brute force for every
     point instead (slow reference).
     Returns (B, V) float64 metres, positive outside the object.
     """
@@ -99,11 +103,16 @@ def hand_to_object(object_sdf: ObjectSDF, points: np.ndarray, band: float = CONT
     if p.ndim != 3 or p.shape[2] != 3:
         raise ValueError(f"points must be (B, V, 3), got {p.shape}")
     flat = np.ascontiguousarray(p.reshape(-1, 3))
+    inside_band = band if inside_band is None else float(inside_band)
     if exact:
         d = exact_signed_distance(object_sdf.vertices, object_sdf.faces, flat) if len(flat) else np.zeros(0)
     else:
         with torch.no_grad():
             d = object_sdf.query(torch.from_numpy(flat), refine=True, refine_band=band).numpy()
+        deep = (d <= -band) & (d > -inside_band)  # penetrating deeper than band: exact down to inside_band
+        if deep.any():
+            d = d.copy()
+            d[deep] = _sdf.signed_distance(object_sdf.vertices, object_sdf.faces, flat[deep])
     return d.reshape(p.shape[:2])
 
 
@@ -269,8 +278,8 @@ def object_to_hand(hand_vertices: np.ndarray, hand_faces: np.ndarray, object_ver
 
     Prefilter (rigorous): a hand face can hold a point q within ``band`` of
     an object vertex o only if ``|sdf(q)| < band`` (o lies on the object's
-    surface), and then, sdf being 1-Lipschitz, its corners have ``|sdf| <=
-    band + 2 r_f`` (r_f the face's centroid-to-corner radius). Only those
+    surface), and then, sdf being 1-Lipschitz, each corner i has ``|sdf| <=
+    band + e_i`` (e_i the longest edge at that corner). Only those
     faces are joined with the object's vertices (:func:`_closest_pairs`:
     k-d trees, sphere, box and nearest-vertex bounds); the surviving pairs
     are measured exactly and signed by the pseudo-normal of the closest
@@ -310,12 +319,19 @@ def object_to_hand(hand_vertices: np.ndarray, hand_faces: np.ndarray, object_ver
     for b in range(B):
         v = hv[b]
         ix = _hand_index(v, hf, mates)
-        # faces that may hold a point within band of the object's surface: such
-        # a point's corners have |sdf| <= band + 2 r_f (sdf is 1-Lipschitz);
-        # the grid may read high by GRID_MARGIN, and by 2x the distance beyond
-        # the object's box (the grid's box is larger still: this only widens)
-        slack = GRID_MARGIN + 2 * np.linalg.norm(v - np.clip(v, lo, hi), axis=1)
-        near = (np.abs(hs[b]) - slack)[hf].min(1) <= band + 2 * ix.face_radius
+        # faces that may hold a point within band of the object's surface. A
+        # lower bound on |sdf| at each hand vertex: the grid may read high by
+        # GRID_MARGIN, and by 2x the distance beyond the object's box (the
+        # grid's box is larger still: this only widens); and the surface lies
+        # inside the object's box, so the distance to the box bounds it too.
+        box = np.linalg.norm(v - np.clip(v, lo, hi), axis=1)
+        lower = np.maximum(np.abs(hs[b]) - (GRID_MARGIN + 2 * box), box)
+        # sdf is 1-Lipschitz and a point q of the face is within e_i (the
+        # longest edge at corner i) of every corner i: |sdf(q)| >= max_i (lower_i - e_i)
+        tri = v[hf]
+        e = np.linalg.norm(tri - tri[:, [1, 2, 0]], axis=2)  # edges ab, bc, ca
+        reach = np.maximum(e, e[:, [2, 0, 1]])  # longest edge at a, b, c
+        near = (lower[hf] - reach).max(1) <= band
         if not near.any():
             continue
         sel, d, f, w, feat, vtx = _closest_pairs(ix, np.flatnonzero(near), tree, ov, band)

@@ -12,10 +12,20 @@ processed in batches; the object's grid SDF is built once per process.
 Parameters (pipeline config ``[contact]``):
 
 * ``contact_distance`` (m, default 0.0045, :data:`~grabdata.contact.labels.CONTACT_DISTANCE`);
-* ``band`` (m, default 0.010): hand → object distances are exact inside it
-  (object → hand ones out to ``contact_distance`` + :data:`OBJECT_BAND_MARGIN`);
+* ``band`` (m, default 0.010): the widest band of exact distances; within it
+  hand → object distances are exact out to ``contact_distance`` +
+  :data:`HAND_BAND_MARGIN` and inside the object, object → hand ones out to
+  ``contact_distance`` + :data:`OBJECT_BAND_MARGIN` (what the table needs);
 * ``exact`` (default false): brute-force reference distances (slow: seconds per frame);
-* ``batch_frames`` (default 64): frames per batch.
+* ``batch_frames`` (default 64): frames per batch;
+* ``rings`` (default false): the S.7 ring filter (:mod:`grabdata.contact.rings`)
+  on every frame where the hand penetrates the object: contact behind a
+  dropped (inner-surface) ring is removed, vertices enclosed by kept rings are
+  added; the table's ``ring_vertices`` / ``ring_removed`` record both (null
+  when off);
+* ``ring_subset_fraction`` (default 0.9, :data:`~grabdata.contact.rings.SUBSET_FRACTION`);
+* ``mcap`` (default true): also write ``mcap/<seq>.contact.mcap``, a per-frame
+  contact channel for Foxglove (:func:`grabdata.contact.export.write_contact_mcap`).
 
 Register it with the runner by importing this module
 (``import grabdata.contact.stage``).
@@ -24,26 +34,29 @@ Register it with the runner by importing this module
 from __future__ import annotations
 
 import functools
+import hashlib
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import pyarrow as pa
 import torch
 
 from grabdata.determinism import torch_fixed
+from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from grabdata import schema
 from grabdata.contact.distance import CONTACT_BAND, hand_to_object, object_to_hand, to_object_frame
 from grabdata.contact.labels import CONTACT_DISTANCE, ContactLabels, contact_labels
+from grabdata.contact.rings import SUBSET_FRACTION, apply_rings, ring_contact, root_vertex
 from grabdata.errors import InputError
 from grabdata.io import parquet
 from grabdata.pipeline.stage import Stage, WorkUnit, register
 from grabdata.store import Artifact, Store, hash_file
 
-__all__ = ["CONTACT", "HAND_MODELS", "OBJECT_BAND_MARGIN", "contact_table", "sequence_contact"]
+__all__ = ["CONTACT", "HAND_BAND_MARGIN", "HAND_MODELS", "OBJECT_BAND_MARGIN", "RingMasks", "contact_table", "sequence_contact"]
 
 #: body_pose model names this stage reads, and the HandModel side of each.
 HAND_MODELS = {"right_hand": "right", "left_hand": "left"}
@@ -53,6 +66,15 @@ DEFAULT_BATCH_FRAMES = 64
 #: are measured exactly out to ``contact_distance`` plus this (metres), and
 #: reported +inf beyond (a third less work per frame than the full 10 mm band).
 OBJECT_BAND_MARGIN = 0.001
+#: Hand → object distances are refined (exact) where the grid reads within
+#: ``contact_distance`` plus this (metres) outside the object, and within the
+#: full ``band`` inside it (the penetration depths): near the surface the
+#: grid's 2 mm level interpolates a 1-Lipschitz field, so it reads within
+#: sqrt(3)/2 x 2 mm = 1.73 mm of the truth, and every vertex truly within
+#: contact_distance is refined. Values farther out never reach the table
+#: (labels and penetration depths only), so the table is the same as with the
+#: full band on both sides, at less of the hand → object cost.
+HAND_BAND_MARGIN = 0.0025
 
 
 def _pick(arts: list[Artifact]) -> Artifact:
@@ -92,9 +114,18 @@ def _stack(col, n: int, name: str, origin: str) -> np.ndarray:
     return a
 
 
+class RingMasks(NamedTuple):
+    """What the S.7 ring filter did over T frames: enclosed (T, N) bool, vertices added or kept by kept rings;
+    removed (T, N) bool, contact it took out (inner surfaces)."""
+
+    enclosed: np.ndarray
+    removed: np.ndarray
+
+
 def sequence_contact(side: str, hand: Mapping[str, np.ndarray], obj, rotation: np.ndarray, translation: np.ndarray, *,
                      contact_distance: float = CONTACT_DISTANCE, band: float = CONTACT_BAND, exact: bool = False,
-                     batch_frames: int = DEFAULT_BATCH_FRAMES, progress=None) -> ContactLabels:
+                     batch_frames: int = DEFAULT_BATCH_FRAMES, progress=None, rings: bool = False,
+                     ring_subset_fraction: float = SUBSET_FRACTION) -> ContactLabels | tuple[ContactLabels, RingMasks]:
     """Contact of one hand with one object over T frames.
 
     side: "right" or "left". hand: ``global_orient`` (T, 3) rad, ``pose``
@@ -102,7 +133,9 @@ def sequence_contact(side: str, hand: Mapping[str, np.ndarray], obj, rotation: n
     columns). obj: an ObjectModel. rotation: (T, 3, 3) object → world;
     translation: (T, 3) m; frames with NaN (pose missing) get no contact and
     NaN penetration. progress: optional callable(frames_done) after each batch.
-    Returns :class:`ContactLabels` with B = T.
+    rings: apply the S.7 ring filter (:mod:`grabdata.contact.rings`).
+    Returns :class:`ContactLabels` with B = T, and with ``rings`` also the
+    :class:`RingMasks`.
     """
     from grabdata.objects.sdf import object_sdf
 
@@ -118,27 +151,72 @@ def sequence_contact(side: str, hand: Mapping[str, np.ndarray], obj, rotation: n
     for name in ("global_orient", "pose", "transl", "betas"):
         valid &= np.isfinite(hand[name]).all(1)
     idx = np.flatnonzero(valid)
+    masks = RingMasks(np.zeros((T, N), bool), np.zeros((T, N), bool)) if rings else None
+    ring_args = (obj.faces, root_vertex(model.v_template.numpy(), model.j_template[0].numpy()), ring_subset_fraction)
     with torch_fixed(deterministic_algorithms=False):
         for s in range(0, len(idx), batch_frames):
             _batch(model, sdf, faces, parts, hand, rotation, translation, idx[s : s + batch_frames], out,
-                   contact_distance, band, exact)
+                   contact_distance, band, exact, masks, ring_args)
             if progress is not None:
                 progress(s + min(batch_frames, len(idx) - s))
-    return out
+    return out if masks is None else (out, masks)
 
 
-def _batch(model, sdf, faces, parts, hand, rotation, translation, f, out, contact_distance, band, exact) -> None:
-    """Pose, measure and label frames ``f`` (n,) int, writing into ``out`` (ContactLabels over all frames)."""
+def _batch(model, sdf, faces, parts, hand, rotation, translation, f, out, contact_distance, band, exact,
+           masks: RingMasks | None = None, ring_args=None) -> None:
+    """Pose, measure and label frames ``f`` (n,) int, writing into ``out`` (ContactLabels over all frames)
+    and, when ``masks`` is given, running the ring filter on the frames where the hand penetrates."""
     with torch.no_grad():
         posed = model(torch.from_numpy(hand["global_orient"][f]), torch.from_numpy(hand["pose"][f]),
                       torch.from_numpy(hand["transl"][f]), torch.from_numpy(hand["betas"][f])).vertices.numpy()
     pv = to_object_frame(posed, rotation[f], translation[f])
-    d = hand_to_object(sdf, pv, band=band, exact=exact)
+    d = hand_to_object(sdf, pv, band=min(band, contact_distance + HAND_BAND_MARGIN), inside_band=band, exact=exact)
     surf = object_to_hand(pv, faces, sdf.vertices, hand_sdf=d, band=min(band, contact_distance + OBJECT_BAND_MARGIN),
                           exact=exact)
     lab = contact_labels(d, surf, parts, contact_distance)
+    if masks is not None:
+        _rings(lab, surf, pv, faces, parts, sdf.vertices, d, f, masks, *ring_args)
     for k, x in enumerate(lab):
         out[k][f] = x
+
+
+def _rings(lab: ContactLabels, surf, pv, faces, parts, ov, d, f, masks: RingMasks, object_faces, root, fraction) -> None:
+    """The S.7 ring filter on the batch's penetrating frames: edits ``lab`` in place, fills ``masks`` at rows ``f``."""
+    for b in np.flatnonzero((d < 0).any(1)):
+        rc = ring_contact(pv[b], faces, ov, object_faces, root, fraction)
+        if not rc.rings:
+            continue
+        new, removed = apply_rings(lab.object_contact[b], rc, object_faces)
+        added = new & ~lab.object_contact[b]
+        if added.any():  # enclosed but beyond the distance rule: label by the nearest hand vertex
+            a = np.flatnonzero(added)
+            vtx = np.where(surf.vertex[b, a] >= 0, surf.vertex[b, a], cKDTree(pv[b]).query(ov[a])[1])
+            lab.object_parts[b, a] = parts[vtx]
+            has = surf.face[b, a] >= 0
+            fid = np.where(has, surf.face[b, a], _vertex_face(faces)[vtx])
+            lab.hand_face[b, a] = fid
+            onehot = (faces[fid] == vtx[:, None]).astype(np.float64)
+            lab.hand_barycentric[b, a] = np.where(has[:, None], surf.barycentric[b, a], onehot)
+        lab.object_contact[b] = new
+        lab.object_parts[b, ~new] = 0
+        lab.hand_face[b, ~new] = -1
+        lab.hand_barycentric[b, ~new] = 0.0
+        masks.enclosed[f[b]] = rc.enclosed
+        masks.removed[f[b]] = removed
+
+
+@functools.lru_cache(maxsize=4)
+def _vertex_face_cached(key: bytes, faces_bytes: bytes, F: int) -> np.ndarray:
+    fa = np.frombuffer(faces_bytes, dtype=np.int64).reshape(F, 3)
+    out = np.zeros(int(fa.max()) + 1, np.int64)
+    out[fa[::-1].reshape(-1)] = np.repeat(np.arange(F)[::-1], 3)  # the lowest face id holding each vertex
+    return out
+
+
+def _vertex_face(faces: np.ndarray) -> np.ndarray:
+    """(V,) int64: one face holding each vertex (the lowest id)."""
+    fa = np.ascontiguousarray(faces, dtype=np.int64)
+    return _vertex_face_cached(hashlib.blake2b(fa.tobytes(), digest_size=16).digest(), fa.tobytes(), len(fa))
 
 
 def _lists(mask: np.ndarray, values: np.ndarray | None, typ: pa.DataType) -> pa.ListArray:
@@ -154,10 +232,12 @@ def _lists(mask: np.ndarray, values: np.ndarray | None, typ: pa.DataType) -> pa.
     return pa.ListArray.from_arrays(pa.array(offsets), inner)
 
 
-def contact_table(sequence: str, times: np.ndarray, frames: np.ndarray, model: str, labels: ContactLabels) -> pa.Table:
+def contact_table(sequence: str, times: np.ndarray, frames: np.ndarray, model: str, labels: ContactLabels,
+                  rings: RingMasks | None = None) -> pa.Table:
     """The ``contact`` rows (partition keys excluded) of one hand over a sequence's frames.
 
-    times: (T,) float64 s; frames: (T,) int frame ids; labels: B = T.
+    times: (T,) float64 s; frames: (T,) int frame ids; labels: B = T;
+    rings: what the ring filter did (ring_vertices / ring_removed are null without it).
     """
     s = schema.load("contact").arrow(with_partition=False)
     T = len(frames)
@@ -172,6 +252,9 @@ def contact_table(sequence: str, times: np.ndarray, frames: np.ndarray, model: s
         "hand_faces": _lists(labels.object_contact, labels.hand_face, pa.int32()),
         "hand_barycentric": _lists(labels.object_contact, labels.hand_barycentric, s.field("hand_barycentric").type.value_type),
         "hand_vertices": _lists(labels.hand_contact, None, pa.int32()),
+        "ring_vertices": (pa.nulls(T, pa.list_(pa.int32())) if rings is None
+                          else _lists(rings.enclosed & labels.object_contact, None, pa.int32())),
+        "ring_removed": pa.nulls(T, pa.list_(pa.int32())) if rings is None else _lists(rings.removed, None, pa.int32()),
         "n_contact": pa.array(labels.object_contact.sum(1).astype(np.int32)),
         "penetration_max": pa.array(pen[:, 0]),
         "penetration_mean": pa.array(pen[:, 1]),
@@ -206,7 +289,10 @@ def run_contact(unit: WorkUnit, staging: Path, params: Mapping[str, Any]) -> tup
     tables = []
     kw = dict(contact_distance=float(params.get("contact_distance", CONTACT_DISTANCE)),
               band=float(params.get("band", CONTACT_BAND)), exact=bool(params.get("exact", False)),
-              batch_frames=int(params.get("batch_frames", DEFAULT_BATCH_FRAMES)))
+              batch_frames=int(params.get("batch_frames", DEFAULT_BATCH_FRAMES)), rings=bool(params.get("rings", False)),
+              ring_subset_fraction=float(params.get("ring_subset_fraction", SUBSET_FRACTION)))
+    if not 0 < kw["ring_subset_fraction"] <= 1:
+        raise InputError(f"[contact] ring_subset_fraction ({kw['ring_subset_fraction']}) must lie in (0, 1]; fix the pipeline config")
     if not kw["contact_distance"] < kw["band"]:
         raise InputError(f"[contact] contact_distance ({kw['contact_distance']}) must be below band ({kw['band']}); fix the pipeline config")
     for model in dict.fromkeys(bmodel.tolist()):
@@ -233,23 +319,34 @@ def run_contact(unit: WorkUnit, staging: Path, params: Mapping[str, Any]) -> tup
             rot[have], tr[have] = mats, otr[k[have]]
         if (~have).any():
             notes.append(f"{model}: {int((~have).sum())} frames without an object pose; no contact there")
-        labels = sequence_contact(HAND_MODELS[model], hand, obj, rot, tr, **kw)
+        res = sequence_contact(HAND_MODELS[model], hand, obj, rot, tr, **kw)
+        labels, masks = res if kw["rings"] else (res, None)
         times = np.asarray(bp.column("time").to_numpy())[rows]
-        tables.append(contact_table(unit.key, times, frames, model, labels))
+        tables.append(contact_table(unit.key, times, frames, model, labels, masks))
     if not tables:
         return [], notes + [f"{bp_path}: no right_hand or left_hand rows in body_pose; no contact computed"]
     s = schema.load("contact")
     rel = unit.payload["body_pose"].replace("body_pose/", "contact/", 1)
-    parquet.write_table(pa.concat_tables(tables), staging / rel, s)
+    table = pa.concat_tables(tables)
+    parquet.write_table(table, staging / rel, s)
     art = Artifact(path=rel, table="contact", schema=s.tag, hash=hash_file(staging / rel), size=(staging / rel).stat().st_size,
                    stage="contact", unit=unit.key)
-    return [art], notes
+    arts = [art]
+    if bool(params.get("mcap", True)):
+        from grabdata.contact.export import CONTACT_MCAP_SCHEMA, write_contact_mcap
+
+        mrel = f"mcap/{unit.key}.contact.mcap"
+        (staging / mrel).parent.mkdir(parents=True, exist_ok=True)
+        write_contact_mcap(staging / mrel, table, name)
+        arts.append(Artifact(path=mrel, table="contact_mcap", schema=f"{CONTACT_MCAP_SCHEMA}/{s.version}", hash=hash_file(staging / mrel),
+                             size=(staging / mrel).stat().st_size, stage="contact", unit=unit.key))
+    return arts, notes
 
 
 CONTACT = register(
     Stage(
         name="contact",
-        version=1,
+        version=2,
         plan=plan_contact,
         run=run_contact,
         description="body_pose + object_pose → contact (per-frame contact vertices, part ids, S.4 correspondences, penetration)",

@@ -389,6 +389,31 @@ class SequenceRecording:
             ).partition(np.full(b - a, V))
             self._rr.send_columns(path, indexes=self._indexes(fr[a:b], t[a:b]), columns=cols, recording=self._stream)
 
+    def vertex_colors(self, name: str, times: Any, vertex_colors: Any, *, frames: Any = None) -> None:
+        """Log per-frame vertex colours of a mesh at ``world/<name>`` (contact colouring of a rigid object).
+
+        Parameters
+        ----------
+        name : str, an entity logged with :meth:`static_mesh` *without* vertex colours
+            (static colours would win over these)
+        times : (T,) float64, seconds
+        vertex_colors : (T, V, 3|4) uint8 RGB(A)
+        frames : (T,) int or None, frame indices (default 0..T-1)
+        """
+        self._check_open()
+        rr = self._rr
+        t = _times(times)
+        T = t.shape[0]
+        c = np.asarray(vertex_colors)
+        if c.dtype != np.uint8 or c.ndim != 3 or c.shape[0] != T or c.shape[2] not in (3, 4):
+            raise ValueError(f"mesh {name!r}: vertex_colors must be (T, V, 3|4) = ({T}, V, 3|4) uint8, got {c.dtype} {c.shape}")
+        fr = _frames(frames, T)
+        V = c.shape[1]
+        flat = c.reshape(T * V, c.shape[2])
+        for a, b in _chunk_bounds(np.full(T, V * c.shape[2], dtype=np.int64)):
+            cols = rr.Mesh3D.columns(vertex_colors=flat[a * V : b * V]).partition(np.full(b - a, V))
+            rr.send_columns(_entity(name), indexes=self._indexes(fr[a:b], t[a:b]), columns=cols, recording=self._stream)
+
     def transforms(
         self,
         name: str,

@@ -18,9 +18,10 @@ point, the rest wherever the pose puts them), one torch/numpy thread:
   largest error in mm over the vertices within the band, whether every sign
   agrees;
 * ``contact``: the whole per-frame work of the contact stage after posing
-  (both directions, object → hand out to the contact threshold + 1 mm as the
-  stage does, + labels) against the brute-force reference of both directions
-  (``exact=True``), and object → hand alone over the full 10 mm band;
+  (both directions with the stage's bands: hand → object exact out to the
+  contact threshold + 2.5 mm outside and 10 mm inside, object → hand out to
+  the threshold + 1 mm, + labels) against the brute-force reference of both
+  directions (``exact=True``), and object → hand alone over the full 10 mm band;
 * the one-off grid build time.
 
 ``trimesh.proximity.signed_distance`` is tried first; without rtree (not a
@@ -79,7 +80,7 @@ def bench_object(name: str, frames: int, ref_frames: int, seed: int) -> dict:
     import torch
 
     from grabdata.contact import CONTACT_BAND, CONTACT_DISTANCE, contact_labels, hand_to_object, object_to_hand
-    from grabdata.contact.stage import OBJECT_BAND_MARGIN
+    from grabdata.contact.stage import HAND_BAND_MARGIN, OBJECT_BAND_MARGIN
     from grabdata.models.hand import HandModel
     from grabdata.objects import get_object
     from grabdata.objects.sdf import object_sdf
@@ -105,8 +106,10 @@ def bench_object(name: str, frames: int, ref_frames: int, seed: int) -> dict:
     fast_h2o, d = best(lambda: hand_to_object(sdf, pv))
     fast_o2h, s = best(lambda: object_to_hand(pv, faces, sdf.vertices, hand_sdf=d))
     stage_band = CONTACT_DISTANCE + OBJECT_BAND_MARGIN
-    rest, _ = best(lambda: contact_labels(d, object_to_hand(pv, faces, sdf.vertices, hand_sdf=d, band=stage_band), parts))
-    fast_contact = fast_h2o + rest
+    hand_band = CONTACT_DISTANCE + HAND_BAND_MARGIN
+    stage_h2o, ds = best(lambda: hand_to_object(sdf, pv, band=hand_band, inside_band=CONTACT_BAND))
+    rest, _ = best(lambda: contact_labels(ds, object_to_hand(pv, faces, sdf.vertices, hand_sdf=ds, band=stage_band), parts))
+    fast_contact = stage_h2o + rest
 
     t0 = time.perf_counter()
     ref = hand_to_object(sdf, pv[:ref_frames], exact=True)
@@ -137,6 +140,7 @@ def bench_object(name: str, frames: int, ref_frames: int, seed: int) -> dict:
         "contact": {
             "object_to_hand_fast_frames_per_s_10mm_band": round(1 / fast_o2h, 2),
             "object_band_m": stage_band,
+            "hand_band_m": hand_band,
             "fast_frames_per_s": round(1 / fast_contact, 2),
             "exact_frames_per_s": round(1 / exact_contact, 4),
             "speedup": round(exact_contact / fast_contact, 1),
