@@ -251,3 +251,79 @@ def test_field_float32_and_bad_input(mug_field):
         mug_field.encode("mug", np.eye(4))
     with pytest.raises(ValueError, match="ball"):
         FieldBPS(np.array([[0.2, 0.0, 0.0]]))
+
+
+# ---------------------------------------------------------------- flat lookup vs brute force
+def brute_surface_dists(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, block: int = 32) -> np.ndarray:
+    """Unsigned distance from each point to the nearest of ALL triangles (Ericson's closest point, float64).
+
+    The slow, obvious reference: (P, F) point-triangle pairs, no acceleration structure.
+    """
+    tri = np.asarray(vertices, np.float64)[np.asarray(faces)]
+    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+    ab, ac = b - a, c - a
+    out = np.empty(len(points))
+    for s in range(0, len(points), block):
+        p = np.asarray(points[s:s + block], np.float64)[:, None, :]  # (B, 1, 3)
+        ap, bp, cp = p - a, p - b, p - c
+        d1, d2 = (ab * ap).sum(-1), (ac * ap).sum(-1)
+        d3, d4 = (ab * bp).sum(-1), (ac * bp).sum(-1)
+        d5, d6 = (ab * cp).sum(-1), (ac * cp).sum(-1)
+        va, vb, vc = d3 * d6 - d5 * d4, d5 * d2 - d1 * d6, d1 * d4 - d3 * d2
+        with np.errstate(divide="ignore", invalid="ignore"):
+            denom = va + vb + vc
+            v, w = vb / denom, vc / denom  # interior
+            q = a + v[..., None] * ab + w[..., None] * ac
+            regions = [
+                ((d1 <= 0) & (d2 <= 0), np.broadcast_to(a, q.shape)),
+                ((d3 >= 0) & (d4 <= d3), np.broadcast_to(b, q.shape)),
+                ((d6 >= 0) & (d5 <= d6), np.broadcast_to(c, q.shape)),
+                ((vc <= 0) & (d1 >= 0) & (d3 <= 0), a + (d1 / (d1 - d3))[..., None] * ab),
+                ((vb <= 0) & (d2 >= 0) & (d6 <= 0), a + (d2 / (d2 - d6))[..., None] * ac),
+                ((va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0),
+                 b + ((d4 - d3) / ((d4 - d3) + (d5 - d6)))[..., None] * (c - b)),
+            ]
+        closest = q  # interior unless a vertex / edge region applies
+        for mask, pt in reversed(regions):  # Ericson's order: the earlier regions win
+            closest = np.where(mask[..., None], pt, closest)
+        out[s:s + block] = np.sqrt(((p - closest) ** 2).sum(-1)).min(1)
+    return out
+
+
+def test_brute_reference_on_a_box():
+    import trimesh
+
+    box = trimesh.creation.box(extents=(0.06, 0.04, 0.02))
+    h = np.array([0.03, 0.02, 0.01])
+    rng = np.random.default_rng(30)
+    p = rng.uniform(-0.08, 0.08, (300, 3))
+    q = np.abs(p) - h
+    exact = np.where((q <= 0).all(1), -q.max(1), np.linalg.norm(np.maximum(q, 0), axis=1))
+    np.testing.assert_allclose(brute_surface_dists(box.vertices, box.faces, p), exact, atol=1e-12)
+
+
+def test_flat_lookup_matches_the_octree_walk(mug_field):
+    fld = mug_field.field("mug")
+    p = make_basis(20_000, seed=31, sampling="uniform")  # everywhere in the ball, all depths
+    u = ((p - fld.lo) / fld.spacing).astype(np.float32)
+    xyz = [np.ascontiguousarray(u[:, k]) for k in range(3)]
+    flat, walk = fld.lookup(*xyz), fld.query_grid_units(*xyz)
+    assert np.abs(flat - walk).max() < 2e-6  # the same polynomials, re-expressed: float32 rounding only
+    assert len(fld.levels) == 4
+
+
+@pytest.mark.parametrize("lookup", ["flat", "octree"])
+def test_field_bps_against_brute_force(mug_field, lookup):
+    from grabdata.objects import get_object
+
+    obj = get_object("mug")
+    fb = FieldBPS(mug_field.basis, lookup=lookup)
+    fb._fields["mug"] = mug_field.field("mug")
+    rng = np.random.default_rng(32)
+    pick = rng.choice(len(fb.basis), 160, replace=False)
+    R = np.stack([np.eye(3), _rotation(rng), _rotation(rng), np.diag([-1.0, 1, 1]) @ _rotation(rng)])  # last: mirrored
+    got = fb.encode("mug", R)[:, pick]
+    exact = np.stack([brute_surface_dists(obj.vertices, obj.faces, fb.basis[pick] @ r + obj.centroid) for r in R])
+    err = np.abs(got - exact)
+    assert err.max() <= 5e-4, f"max error {err.max() * 1e3:.3f} mm"  # the stated bound: 0.5 mm
+    assert err.mean() < 1.5e-4

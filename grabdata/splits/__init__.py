@@ -9,7 +9,11 @@
 
 Modules: :mod:`~grabdata.splits.bps` (basis point sets),
 :mod:`~grabdata.splits.filters` (rules i-v), :mod:`~grabdata.splits.config`
-(object-held-out splits), :mod:`~grabdata.splits.noise` (RefineNet inputs).
+(object-held-out splits), :mod:`~grabdata.splits.noise` (RefineNet inputs),
+:mod:`~grabdata.splits.mirror` (left-hand mirroring),
+:mod:`~grabdata.splits.frames` (filters -> grabnet_frame columns),
+:mod:`~grabdata.splits.stage` (the ``split`` pipeline stage, ``grabdata split``;
+read the result with :class:`grabdata.datasets.GrabNetDataset`).
 """
 
 from grabdata.splits.bps import (

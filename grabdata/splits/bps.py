@@ -57,6 +57,17 @@ surface distance: mean ~0.08 mm, max < 0.5 mm measured on the mug, apple and
 stanford bunny (the sample encoding sits above the surface distance by the
 sampling gap: 0.13 mm mean, up to ~3 mm on the mug).
 
+The lookup is flat (:meth:`DistanceField.lookup`): walking the octree level
+by level cost four rounds of gathers and evaluations per point (97 % of the
+basis points go below level 0), so per object three tables are built once
+(~2-3 s, ~24 MB for the mug): each level-0 cell's code, a brick of 8**3
+slots per split level-0 cell naming the leaf that holds each 1 mm sub-cell,
+and every leaf's polynomial re-expressed in its level-0 cell's coordinates.
+A point then costs three gathers and one evaluation, whatever its depth:
+2.4-3.2x the walk, same values to float32 rounding (``tests/test_bps.py``).
+Two of the gathers go to tables bigger than a core's L2 cache, so on a busy
+machine memory latency is about half the time.
+
 Units: metres everywhere. Rotations are (3, 3) matrices acting on column
 vectors (``x' = R @ x``), as in :mod:`grabdata.models.lbs`.
 """
@@ -405,6 +416,26 @@ def _eval_cells(C: np.ndarray, x: np.ndarray, y: np.ndarray, z: np.ndarray) -> n
     return c[0] + x * (c[1] + y * (c[4] + z * c[7]) + z * c[5]) + y * (c[2] + z * c[6]) + z * c[3]
 
 
+def _reexpress(C: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Trilinear coefficients C (m, 8) in u = a X + b (a (m,), b (m, 3)) -> coefficients in X, float64.
+
+    Substitutes ``u_k = a X_k + b_k`` into c0 + c1 x + c2 y + c3 z + c4 xy +
+    c5 xz + c6 yz + c7 xyz (the order of :func:`_trilinear_coefficients`).
+    """
+    c0, c1, c2, c3, c4, c5, c6, c7 = C.T
+    bx, by, bz = b.T
+    return np.stack([
+        c0 + c1 * bx + c2 * by + c3 * bz + c4 * bx * by + c5 * bx * bz + c6 * by * bz + c7 * bx * by * bz,
+        a * (c1 + c4 * by + c5 * bz + c7 * by * bz),
+        a * (c2 + c4 * bx + c6 * bz + c7 * bx * bz),
+        a * (c3 + c5 * bx + c6 * by + c7 * bx * by),
+        a * a * (c4 + c7 * bz),
+        a * a * (c5 + c7 * by),
+        a * a * (c6 + c7 * bx),
+        a * a * a * c7,
+    ], axis=1)
+
+
 class DistanceField:
     """Unsigned distance to a triangle surface on an adaptive grid over a ball: fast, batched lookups.
 
@@ -545,6 +576,134 @@ class DistanceField:
             idx, pos = idx[keep], nxt[keep]
         return np.abs(out, out=out)
 
+    # ---------------------------------------------------------------- flat lookup (the fast path)
+    def leaf_ids(self, x: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """Global id of the finest cell holding each point (level-0 cell units, float32 (n,) each).
+
+        Ids number the cells of every level one after the other: level 0's
+        dense ``n0**3`` first (``x + n0 (y + n0 z)``), then each finer level's
+        cells in storage order. The reference walk down the octree, as
+        :meth:`query_grid_units` walks it.
+        """
+        n0 = self.n0
+        ix, iy, iz = x.astype(np.int64), y.astype(np.int64), z.astype(np.int64)
+        leaf = ix + n0 * (iy + n0 * iz)
+        pos = self.levels[0][1][leaf].astype(np.int64)
+        idx = np.flatnonzero(pos >= 0)
+        pos = pos[idx]
+        start = n0**3
+        for k in range(1, len(self.levels)):
+            if not len(idx):
+                break
+            C, B = self.levels[k]
+            f = np.float32(2**k)
+            jx, jy, jz = (x[idx] * f).astype(np.int64), (y[idx] * f).astype(np.int64), (z[idx] * f).astype(np.int64)
+            pos = pos + ((jx & 1) | ((jy & 1) << 1) | ((jz & 1) << 2))
+            leaf[idx] = start + pos
+            start += len(C)
+            nxt = B[pos]
+            keep = nxt >= 0
+            idx, pos = idx[keep], nxt[keep].astype(np.int64)
+        return leaf
+
+    def _flat_tables(self):
+        """Build (once) the tables of :meth:`lookup`.
+
+        * ``code`` (n0**3, 2) int32 ``[base, mask]``: for a level-0 cell that is
+          split, the start of its brick of 8**3 slots and mask 511; otherwise
+          the slot holding its own id and mask 0; so ``base + (sub & mask)`` is
+          the slot of a point in 1/8-cell ``sub`` (0..511) of that cell.
+        * ``slots`` (8**3 bricks + n0**3,) int32: the global leaf id of each
+          1/8 cell (the finest level's spacing) of every split level-0 cell,
+          then ``0 .. n0**3 - 1``.
+        * ``coef`` (cells, 8) float32: every leaf's trilinear polynomial
+          re-expressed in the local coordinates of its level-0 cell ([0, 1)^3),
+          computed in float64, so one gather and one evaluation answer any
+          point whatever its depth.
+        """
+        if getattr(self, "_flat", None) is not None:
+            return self._flat
+        n0, L = self.n0, len(self.levels) - 1
+        m = 2**L  # finest cells per level-0 cell side
+        if m**3 > 512:
+            raise ValueError(f"the flat lookup handles up to 4 levels (got {L + 1})")
+        B0 = self.levels[0][1]
+        split = np.flatnonzero(B0 >= 0)
+        code = np.zeros((n0**3, 2), dtype=np.int64)
+        code[:, 0] = len(split) * m**3 + np.arange(n0**3)  # unsplit: the slot holding the cell's own id, mask 0
+        code[split, 0] = np.arange(len(split)) * m**3  # split: the start of its brick, mask m^3 - 1
+        code[split, 1] = m**3 - 1
+        # 1/m-cell centres of every split level-0 cell, in level-0 units; sub = sx + m (sy + m sz)
+        s = (np.arange(m**3)[:, None] // np.array([1, m, m * m])[None]) % m  # (m^3, 3) x fastest
+        cell = np.stack([split % n0, (split // n0) % n0, split // n0**2], 1)  # (S, 3)
+        p = (cell[:, None, :] + (s[None] + 0.5) / m).reshape(-1, 3).astype(np.float32)
+        ids = self.leaf_ids(*(np.ascontiguousarray(p[:, k]) for k in range(3))) if len(p) else np.zeros(0, np.int64)
+        slots = np.concatenate([ids, np.arange(n0**3, dtype=np.int64)])
+        # every cell's polynomial in level-0 local coordinates
+        sizes = [n0**3] + [len(C) for C, _ in self.levels[1:]]
+        starts = np.concatenate([[0], np.cumsum(sizes)])
+        coef = np.zeros((starts[-1], 8), dtype=np.float32)
+        coef[:n0**3] = self.levels[0][0]
+        if len(ids):
+            uid, first = np.unique(ids, return_index=True)
+            deep = uid >= n0**3
+            uid, first = uid[deep], first[deep]
+            lvl = np.searchsorted(starts, uid, side="right") - 1
+            C = np.concatenate([c for c, _ in self.levels[1:]]).astype(np.float64)[uid - n0**3]
+            h = 2.0 ** -lvl  # cell size in level-0 units
+            q = p[first].astype(np.float64) - cell[first // m**3]  # a point of the cell, local to its level-0 cell
+            o = np.floor(q / h[:, None]) * h[:, None]  # the cell's corner
+            coef[uid] = _reexpress(C, 1.0 / h, -o / h[:, None]).astype(np.float32)
+        total = starts[-1]
+        if max(len(slots), total) >= 2**31:
+            raise ValueError(f"field too large for the flat lookup ({total} cells); use lookup='octree'")
+        self._flat = (code.astype(np.int32), slots.astype(np.int32), coef)
+        return self._flat
+
+    def lookup(self, x: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """Same as :meth:`query_grid_units` (to float32 rounding), in one pass: (n,) float32 each, level-0 units.
+
+        Per point: the level-0 cell and the point's 1/8-cell in it, one gather
+        of the cell's code, one of the leaf id, one of the leaf's 8
+        coefficients (already in the level-0 cell's local coordinates) and a
+        trilinear evaluation; no walk down the levels.
+        """
+        code, slots, coef = self._flat_tables()
+        n0 = self.n0
+        fm = np.float32(2 ** (len(self.levels) - 1))
+        m = int(fm)
+        # numpy: float32 - int promotes to float64, fancy indexing is slower than take, strided columns are
+        # slower than a transposed copy, int32 passes beat intp ones; each choice below was measured
+        out = []
+        for v in (x, y, z):
+            f = np.floor(v)
+            i = f.astype(np.int32)
+            v = v - f  # local coordinate in the level-0 cell, [0, 1)
+            out.append((i, v, (v * fm).astype(np.int32)))
+        (ix, fx, sx), (iy, fy, sy), (iz, fz, sz) = out
+        iy += n0 * iz
+        ix += n0 * iy
+        sy += m * sz
+        sx += m * sy
+        bm = np.take(code, ix, axis=0)  # (n, 2) int32: slot base, sub mask
+        sx &= bm[:, 1]
+        sx += bm[:, 0]
+        leaf = np.take(slots, sx)
+        C = np.ascontiguousarray(np.take(coef, leaf, axis=0).T)
+        r = C[7] * fz
+        r += C[4]
+        r *= fy
+        r += C[1]
+        r += C[5] * fz
+        r *= fx
+        t = C[6] * fz
+        t += C[2]
+        t *= fy
+        r += t
+        r += C[3] * fz
+        r += C[0]
+        return np.abs(r, out=r)
+
     def query(self, points: np.ndarray) -> np.ndarray:
         """Distance (metres, float64) at (n, 3) points of the centred frame, each within the ball."""
         p = np.asarray(points, dtype=np.float64)
@@ -562,10 +721,13 @@ class FieldBPS:
     The default way to encode catalog objects for GrabNet: each object's
     :class:`DistanceField` (the unsigned distance to its *surface*, centred
     on its volume centroid, over the whole basis ball) is built once, on
-    first use (~1-4 s per catalog object on one core), and then an encoding
+    first use (~2-6 s per catalog object on one quiet core, flat tables included), and then an encoding
     for rotation ``R`` is the field at the inversely rotated basis ``R.T b``
     (``|b - R x| = |R.T b - x|``): 4096 trilinear lookups, batched over all
-    rotations at once, thousands of encodings per second.
+    rotations at once, thousands of encodings per second (one thread;
+    ``tools/bench/grabnet.py`` compares it with the reference method).
+    ``lookup="octree"`` walks the octree instead of the flat tables (same
+    values to float32 rounding, 2.4-3.2x slower; the cross-check).
 
     Definition: ``dists[t, i]`` is the distance from basis point ``b_i`` to
     the object's *surface* (the mesh, as S.9.1 words it: "the distances from
@@ -583,15 +745,25 @@ class FieldBPS:
         coarsest spacing, number of halvings and refinement tolerance
         (metres; see :class:`DistanceField`). dtype: of the returned
         distances. mesh_fn: name -> (vertices, faces, centre), metres
-        (default: the catalog object and its volume centroid).
+        (default: the catalog object and its volume centroid). lookup:
+        "flat" (default, :meth:`DistanceField.lookup`) or "octree"
+        (:meth:`DistanceField.query_grid_units`).
+
+    ``encode`` accepts any orthogonal matrices, mirrors too: with ``A = M R``
+    (``M`` a reflection) it gives the BPS of the mirrored object ``M R x``
+    (:mod:`grabdata.splits.mirror`).
     """
 
     def __init__(self, basis: np.ndarray | None = None, radius: float = BPS_RADIUS, spacing: float = FIELD_SPACING,
-                 levels: int = FIELD_LEVELS, tol: float = FIELD_TOL, dtype=np.float64, mesh_fn=None):
+                 levels: int = FIELD_LEVELS, tol: float = FIELD_TOL, dtype=np.float64, mesh_fn=None,
+                 lookup: str = "flat"):
         self.basis = _as_basis(make_basis(radius=radius) if basis is None else basis)
         if not np.linalg.norm(self.basis, axis=1).max() <= radius * (1 + 1e-9):
             raise ValueError(f"basis points must lie in the ball of radius {radius} m the field covers")
         self.radius, self.spacing, self.levels, self.tol = float(radius), float(spacing), int(levels), float(tol)
+        if lookup not in ("flat", "octree"):
+            raise ValueError(f'lookup must be "flat" (one-pass tables, the fast default) or "octree" (the walk), got {lookup!r}')
+        self.lookup = lookup
         self.dtype = np.dtype(dtype)
         self._mesh_fn = mesh_fn or _catalog_mesh
         self._fields: dict[str, DistanceField] = {}
@@ -621,14 +793,23 @@ class FieldBPS:
             raise ValueError("rotations must be orthonormal (R.T @ R = I within 1e-6)")
         N = len(self.basis)
         out = np.empty((len(R), N), dtype=self.dtype)
-        bs = self.basis.T / fld.spacing  # (3, N), level-0 cell units
-        off = -fld.lo / fld.spacing
+        query = fld.lookup if self.lookup == "flat" else fld.query_grid_units
+        bs = (self.basis.T / fld.spacing).astype(np.float32)  # (3, N), level-0 cell units
+        off = np.float32(-fld.lo / fld.spacing)
+        R32 = R.astype(np.float32)
         step = max(1, _FIELD_CHUNK // N)
         for s in range(0, len(R), step):
-            r = R[s:s + step]
-            # component k of R.T b for every basis point: sum_j R[j, k] b_j
-            xyz = [(r[:, :, k] @ bs + off).astype(np.float32).ravel() for k in range(3)]
-            out[s:s + step] = fld.query_grid_units(*xyz).reshape(len(r), N)
+            r = R32[s:s + step]
+            # component k of R.T b for every basis point: sum_j R[j, k] b_j, plus the offset; element by
+            # element in a fixed order (not BLAS), so a rotation gives the same bytes in any batch
+            xyz = []
+            for k in range(3):
+                v = r[:, 0, k, None] * bs[0]
+                v += r[:, 1, k, None] * bs[1]
+                v += r[:, 2, k, None] * bs[2]
+                v += off
+                xyz.append(v.ravel())
+            out[s:s + step] = query(*xyz).reshape(len(r), N)
         return out
 
     def clear(self) -> None:

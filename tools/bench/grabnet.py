@@ -23,10 +23,21 @@ one thread unless the key says ``all_cores``:
   path: one tree per object, every rotation one query of the rotated basis
   (cache misses only: each rotation is new).
 
-* ``field_rotations``: ``FieldBPS.encode(name, rotations)``: a distance
-  field of the object's *surface* built once per object (``field.build_s``,
-  not in the rate), then every rotation is 4096 trilinear lookups of the
-  inversely rotated basis, ``--field-rotations`` rotations per call.
+* ``field_rotations``: ``FieldBPS.encode(name, rotations)``, the split
+  stage's path: a distance field of the object's *surface* built once per
+  object (``field.build_s`` and ``field.flat_tables_s``, not in the rate),
+  then every rotation is 4096 one-pass lookups (``DistanceField.lookup``:
+  three gathers and a trilinear evaluation per point) of the inversely
+  rotated basis, ``--field-rotations`` random rotations per call;
+  ``field_rotations_octree`` the same field walked level by level
+  (``lookup="octree"``, the previous path); ``field_rotations_sequence``
+  the flat path on a smooth 120 Hz rotation trajectory (what a sequence's
+  frames look like: neighbouring rotations hit the same cells, so caches
+  help), reported beside, not as the goal.
+* ``loading``: ``GrabNetDataset`` samples/s over a ``--load-rows`` split
+  written as the split stage writes it (row groups of 256 rows), read
+  through a torch DataLoader (batch 64, ``group_sampler``, no workers), and
+  ``dataset[i]`` one by one in index order.
 
 ``max_abs_diff_vs_reference_m`` checks that the timed methods agree. The
 field measures distance to the surface, not to the 10,000 samples, so its
@@ -75,6 +86,64 @@ def _rotations(n: int, seed: int) -> np.ndarray:
     ], 1)
 
 
+def _smooth_rotations(n: int, seed: int) -> np.ndarray:
+    """n rotations of a smooth trajectory sampled at 120 Hz (about 1 rad/s about a slowly turning axis)."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(seed)
+    t = np.arange(n) / 120.0
+    axis = np.stack([np.cos(0.3 * t), np.sin(0.3 * t), 0.5 + 0 * t], 1)
+    omega = axis / np.linalg.norm(axis, axis=1, keepdims=True) * (1.0 / 120.0)
+    start = Rotation.from_rotvec(rng.normal(0, 1, 3))
+    steps = Rotation.from_rotvec(np.cumsum(omega, 0))
+    return (steps * start).as_matrix()
+
+
+def _loading(rows: int, repeats: int) -> dict:
+    """GrabNetDataset samples/s over a split written as the split stage writes it."""
+    import tempfile
+    from pathlib import Path
+
+    from torch.utils.data import DataLoader
+
+    from grabdata import schema
+    from grabdata.datasets import FLOAT_COLUMNS, GrabNetDataset
+    from grabdata.splits.stage import ROW_GROUP_ROWS, _write, frame_table
+
+    rng = np.random.default_rng(0)
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp)
+        per_file = 1024
+        for i in range(0, rows, per_file):
+            K = min(per_file, rows - i)
+            cols = {k: rng.random((K, w), dtype=np.float32) * 0.1 for k, w in FLOAT_COLUMNS.items()}
+            cols["frame"], cols["mirrored"] = np.arange(K, dtype=np.int32), np.zeros(K, bool)
+            _write(frame_table(cols, f"s1_obj_use_{i}", "s1", "mug", "use", 4096),
+                   root / "grabnet_frame" / "split=train" / f"s1_obj_use_{i}.parquet", schema.load("grabnet_frame"), {},
+                   ROW_GROUP_ROWS)
+        size = sum(f.stat().st_size for f in root.rglob("*.parquet"))
+        ds = GrabNetDataset(root, "train")
+        dsn = GrabNetDataset(root, "train", noise=True)
+
+        def loader(d):
+            n = 0
+            for b in DataLoader(d, batch_size=64, sampler=d.group_sampler(seed=0), num_workers=0):
+                n += len(b["bps"])
+            return n
+
+        def indexed():
+            for i in range(len(ds)):
+                ds[i]
+
+        reps = max(2, repeats // 4)
+        return {
+            "rows": len(ds), "file_mb": round(size / 2**20, 1), "row_group_rows": ROW_GROUP_ROWS,
+            "dataloader_batch64_samples_per_s": round(len(ds) / _median_time(lambda: loader(ds), reps), 1),
+            "dataloader_batch64_noise_samples_per_s": round(len(ds) / _median_time(lambda: loader(dsn), reps), 1),
+            "getitem_in_order_samples_per_s": round(len(ds) / _median_time(indexed, reps), 1),
+        }
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", action="store_true", help="print JSON (the only output format)")
@@ -84,6 +153,7 @@ def main() -> None:
     ap.add_argument("--rotations", type=int, default=32, help="rotations per cache_rotations call")
     ap.add_argument("--field-rotations", type=int, default=1024, help="rotations per field_rotations call")
     ap.add_argument("--error-rotations", type=int, default=16, help="random rotations for the field's error check")
+    ap.add_argument("--load-rows", type=int, default=4096, help="rows of the split the loading benchmark reads")
     args = ap.parse_args()
     torch.set_num_threads(1)
     basis = make_basis(seed=0)
@@ -143,7 +213,15 @@ def main() -> None:
     fld = fb.field(args.object)
     build_s = time.perf_counter() - t0
     RF = _rotations(args.field_rotations, seed=2)
+    t0 = time.perf_counter()
+    fld._flat_tables()
+    flat_s = time.perf_counter() - t0
     rate["field_rotations"] = round(len(RF) / _median_time(lambda: fb.encode(args.object, RF), args.repeats), 2)
+    walk = FieldBPS(basis, lookup="octree")
+    walk._fields[args.object] = fld
+    rate["field_rotations_octree"] = round(len(RF) / _median_time(lambda: walk.encode(args.object, RF), max(3, args.repeats // 2)), 2)
+    RS = _smooth_rotations(len(RF), seed=4)
+    rate["field_rotations_sequence"] = round(len(RS) / _median_time(lambda: fb.encode(args.object, RS), args.repeats), 2)
     obj = get_object(args.object)
     RE = _rotations(args.error_rotations, seed=3)
     got = fb.encode(args.object, RE)
@@ -154,6 +232,8 @@ def main() -> None:
     result["field"] = {
         "definition": "distance to the surface (mesh), trilinear on an adaptive signed-distance octree",
         "build_s": round(build_s, 2),
+        "flat_tables_s": round(flat_s, 2),
+        "flat_tables_mb": round(sum(a.nbytes for a in fld._flat_tables()) / 2**20, 1),
         "cells_per_level": list(fld.num_cells),
         "rotations_checked": len(RE),
         "max_abs_err_vs_exact_surface_mm": round(float(err.max()) * 1e3, 4),
@@ -165,6 +245,8 @@ def main() -> None:
         "samples_minus_exact_surface_mean_mm": round(float((samples - exact).mean()) * 1e3, 5),
     }
 
+    result["loading"] = _loading(args.load_rows, args.repeats)
+
     ours = {
         "kdtree_per_cloud": encode(cloud, basis).dists[0],
         "brute_per_cloud": encode(cloud, basis, method="brute").dists[0],
@@ -175,8 +257,7 @@ def main() -> None:
         base = rate["reference_bps_balltree"]
         result["speedup_vs_reference"] = {k: round(v / base, 1) for k, v in rate.items() if not k.startswith("reference")}
         result["max_abs_diff_vs_reference_m"] = {k: float(np.abs(v - ref).max()) for k, v in ours.items()}
-        best = max(result["speedup_vs_reference"].values())
-        result["goal_100x_met"] = bool(best >= 100)
+        result["goal_100x_met"] = bool(result["speedup_vs_reference"]["field_rotations"] >= 100)  # random rotations, one thread
     print(json.dumps(result, indent=2))
 
 
