@@ -1,0 +1,1148 @@
+"""Rollout logs: stream policy rollouts of :class:`grabdata.sim.env.GraspEnv` into a dataset root, and read them back.
+
+A run is one policy on one environment config over N episodes. Its artifacts,
+all recorded in ``manifest.json`` under stage ``"rollout"`` and unit ``<run>``::
+
+    ROOT/rollout_step/run=<run>/part-00000.parquet     one row per env step     (schemas/rollout_step/v1.json)
+    ROOT/rollout_episode/run=<run>/part-00000.parquet  one row per episode      (schemas/rollout_episode/v1.json)
+    ROOT/mcap/rollout/<run>/episode_000000.mcap        one MCAP per episode     (grabdata.sim.recording)
+    ROOT/recordings/rollout/<run>/episode_000000.rrd   rerun views, on request  (not in the manifest)
+
+Images (RGB, depth, affordance) are stored as PNG bytes encoded with OpenCV,
+losslessly (depth bit-exactly, see :func:`encode_depth`). Same seed and config →
+byte-identical Parquet and MCAP files.
+
+Example::
+
+    from grabdata.sim.rollout import run_rollouts, read_episodes, iter_transitions
+    summary = run_rollouts("data", object_name="mug", policy_spec="scripted", episodes=10, seed=0, render=False)
+    episodes = read_episodes("data", summary["run"])          # pandas, one row per episode
+    for t in iter_transitions("data", summary["run"]):        # numpy dicts, for behaviour cloning
+        t["obs"]["proprio"], t["action"]
+
+Writing by hand (any env that follows the GraspEnv interface)::
+
+    with RolloutWriter("data", "mug_scripted", env_config={"object_name": "mug"}, policy="scripted", seed=0) as w:
+        for _ in range(3):
+            obs, info = env.reset(seed=w.next_seed)
+            done = False
+            while not done:
+                action = policy.act(obs, info)
+                next_obs, reward, terminated, truncated, info = env.step(action)
+                w.add_step(obs, action, reward, terminated, truncated, info)
+                obs, done = next_obs, terminated or truncated
+            w.end_episode()
+    # clean exit → finalize(): tables closed, hashed, committed to the manifest
+    # exception  → abort(): the root is left exactly as it was
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import math
+import os
+import re
+import shutil
+import time
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+
+from grabdata import schema as schemas
+from grabdata.errors import GrabdataError, InputError
+from grabdata.io import parquet
+from grabdata.store import LOCK, STAGING, Artifact, Store, hash_config, hash_file
+
+if TYPE_CHECKING:
+    import pandas
+
+__all__ = [
+    "STAGE",
+    "STEP_TABLE",
+    "EPISODE_TABLE",
+    "VIEW_DEPTH_UNIT",
+    "RolloutWriter",
+    "run_rollouts",
+    "default_run_name",
+    "list_runs",
+    "read_steps",
+    "read_episodes",
+    "read_arrays",
+    "iter_transitions",
+    "encode_rgb",
+    "encode_depth",
+    "encode_mask",
+    "decode_rgb",
+    "decode_depth",
+    "encode_depth_view",
+    "decode_mask",
+]
+
+STAGE = "rollout"  # manifest stage of every rollout artifact; the unit is the run name
+STEP_TABLE = "rollout_step"
+EPISODE_TABLE = "rollout_episode"
+MCAP_DIR = "mcap/rollout"  # ROOT/mcap/rollout/<run>/episode_NNNNNN.mcap
+RECORDINGS_DIR = "recordings/rollout"  # ROOT/recordings/rollout/<run>/episode_NNNNNN.rrd (views, not in the manifest)
+
+# --- image encoding ------------------------------------------------------------------
+# RGB and the affordance map are 8-bit PNGs. Depth (float32 metres; the far plane
+# shows as ~90 m) is stored bit-exactly: a 16-bit grey PNG of shape (2H, W) whose
+# rows 0..H-1 hold the high 16 bits of each float32 and rows H..2H-1 the low 16 bits
+# (~9 kB per 128x128 frame against ~3 kB quantised to 0.1 mm, but a behaviour-cloning
+# policy then sees exactly what it saw online). For viewing (MCAP, rerun) depth is
+# re-encoded the usual way: 16-bit PNG of millimetres, clipped at 65.535 m.
+VIEW_DEPTH_UNIT = 1e-3
+# PNG zlib level 1: ~1.3 ms per 128x128 RGB image here, within 2 % of level 6's size
+# on rendered images (level 6 takes 3x longer). Fixed explicitly so that bytes do not
+# depend on OpenCV's default.
+PNG_LEVEL = 1
+
+# --- streaming -----------------------------------------------------------------------
+# Finished episodes are buffered until one of these is reached, then written as one
+# Parquet row group: the writer never holds more than this (plus one episode).
+ROW_GROUP_ROWS = 8192
+ROW_GROUP_BYTES = 32 * 1024 * 1024
+# Episode rows are written every this many episodes.
+EPISODE_GROUP_ROWS = 1024
+# Finished episodes wait as numpy columns (or dicts), not as Arrow tables: each small
+# Arrow table held costs ~25-40 kB of resident memory (mimalloc pages), so 8192 rows of
+# 10-step episodes queued as tables took ~35 MB; one table is built per row group.
+# A part file is closed and the next one opened after this many rows (bounds the
+# footer a reader must parse and lets readers skip whole files).
+FILE_ROWS = 1 << 20
+# Columns whose values are already compressed (PNG): Parquet leaves them uncompressed.
+IMAGE_COLUMNS = ("rgb", "depth", "affordance")
+
+_RUN_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.+-]{0,127}$")
+_ACTION_DIM = 30
+_PROPRIO_DIM = 60
+_REWARD_TERMS = ("grasp", "affordance", "com")
+_REQUIRED_INFO = ("reward_terms", "grasped", "lifted", "object_pos", "object_quat", "hand_qpos")
+
+
+# =============================================================================
+# image codecs
+# =============================================================================
+
+
+def _cv2():
+    try:
+        import cv2
+    except ImportError as exc:  # pragma: no cover - opencv is a dependency
+        raise InputError("rollout images need OpenCV: pip install opencv-python-headless") from exc
+    return cv2
+
+
+def _png(image: np.ndarray, what: str) -> bytes:
+    cv2 = _cv2()
+    ok, buf = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, PNG_LEVEL])
+    if not ok:  # pragma: no cover - OpenCV fails only on unsupported dtypes, checked before
+        raise InputError(f"OpenCV could not encode the {what} image ({image.dtype} {image.shape}) as PNG")
+    return buf.tobytes()
+
+
+def encode_rgb(rgb: np.ndarray) -> bytes:
+    """(H, W, 3) uint8 RGB → PNG bytes (lossless; stored BGR as OpenCV writes PNG)."""
+    a = np.asarray(rgb)
+    if a.dtype != np.uint8 or a.ndim != 3 or a.shape[2] != 3:
+        raise InputError(f"obs['rgb'] must be (H, W, 3) uint8, got {a.dtype} {a.shape}")
+    return _png(np.ascontiguousarray(a[:, :, ::-1]), "rgb")
+
+
+def decode_rgb(data: bytes | np.ndarray) -> np.ndarray:
+    """PNG bytes from :func:`encode_rgb` → (H, W, 3) uint8 RGB."""
+    bgr = _cv2().imdecode(np.frombuffer(data, np.uint8), -1)  # IMREAD_UNCHANGED
+    if bgr is None or bgr.ndim != 3:
+        raise InputError("rgb column holds bytes that are not an RGB PNG image")
+    return np.ascontiguousarray(bgr[:, :, ::-1])
+
+
+def _depth_array(depth: np.ndarray) -> np.ndarray:
+    d = np.asarray(depth)
+    if d.ndim != 2 or not np.issubdtype(d.dtype, np.floating):
+        raise InputError(f"obs['depth'] must be (H, W) float32 metres, got {d.dtype} {d.shape}")
+    return np.ascontiguousarray(d, dtype="<f4")
+
+
+def encode_depth(depth: np.ndarray) -> bytes:
+    """(H, W) float32 metres → bit-exact 16-bit PNG of shape (2H, W): high 16 bits of each value on top, low 16 bits below."""
+    d = _depth_array(depth)
+    halves = d.view("<u2").reshape(d.shape[0], d.shape[1], 2)  # [..., 0] low, [..., 1] high (little-endian)
+    return _png(np.concatenate([halves[..., 1], halves[..., 0]], axis=0), "depth")
+
+
+def decode_depth(data: bytes | np.ndarray) -> np.ndarray:
+    """PNG bytes from :func:`encode_depth` → (H, W) float32 metres, bit-identical to what was encoded."""
+    planes = _cv2().imdecode(np.frombuffer(data, np.uint8), -1)
+    if planes is None or planes.dtype != np.uint16 or planes.ndim != 2 or planes.shape[0] % 2:
+        raise InputError("depth column holds bytes that are not a (2H, W) 16-bit grey PNG written by encode_depth")
+    H = planes.shape[0] // 2
+    halves = np.stack([planes[H:], planes[:H]], axis=-1).astype("<u2")
+    return halves.view("<f4").reshape(H, planes.shape[1]).astype(np.float32)
+
+
+def encode_depth_view(depth: np.ndarray) -> bytes:
+    """(H, W) float32 metres → 16-bit PNG of millimetres (the usual depth-image convention), clipped to [0, 65535]; NaN → 0.
+
+    For viewers (Foxglove, rerun); the table keeps the exact :func:`encode_depth`.
+    """
+    d = np.clip(np.nan_to_num(_depth_array(depth).astype(np.float64), nan=0.0), 0.0, 65535 * VIEW_DEPTH_UNIT)
+    return _png(np.rint(d / VIEW_DEPTH_UNIT).astype(np.uint16), "depth")
+
+
+def encode_mask(mask: np.ndarray) -> bytes:
+    """(H, W) uint8 (the affordance map, 0-255) → 8-bit grey PNG bytes (lossless)."""
+    m = np.asarray(mask)
+    if m.dtype != np.uint8 or m.ndim != 2:
+        raise InputError(f"obs['affordance'] must be (H, W) uint8, got {m.dtype} {m.shape}")
+    return _png(np.ascontiguousarray(m), "affordance")
+
+
+def decode_mask(data: bytes | np.ndarray) -> np.ndarray:
+    """8-bit grey PNG bytes from :func:`encode_mask` → (H, W) uint8."""
+    m = _cv2().imdecode(np.frombuffer(data, np.uint8), -1)
+    if m is None or m.dtype != np.uint8 or m.ndim != 2:
+        raise InputError("affordance column holds bytes that are not an 8-bit grey PNG image")
+    return m
+
+
+_ENCODERS = {"rgb": encode_rgb, "depth": encode_depth, "affordance": encode_mask}
+_DECODERS = {"rgb": decode_rgb, "depth": decode_depth, "affordance": decode_mask}
+
+
+# =============================================================================
+# Arrow helpers
+# =============================================================================
+
+
+def _bytes_column(values: Sequence[bytes | None], typ: pa.DataType) -> pa.Array:
+    """Encoded images (None where absent) as an Arrow array of ``typ``: binary, or list<uint8>."""
+    if pa.types.is_binary(typ) or pa.types.is_large_binary(typ):
+        return pa.array(list(values), typ)
+    lengths = np.array([0 if v is None else len(v) for v in values], np.int64)
+    offsets = np.zeros(len(values) + 1, np.int32)
+    np.cumsum(lengths, out=offsets[1:])
+    flat = np.frombuffer(b"".join(v for v in values if v is not None), np.uint8)
+    mask = pa.array([v is None for v in values], pa.bool_()) if any(v is None for v in values) else None
+    return pa.ListArray.from_arrays(pa.array(offsets, pa.int32()), pa.array(flat, pa.uint8()), type=typ, mask=mask)
+
+
+def _bytes_values(column: pa.Array | pa.ChunkedArray) -> list[np.ndarray | None]:
+    """Inverse of :func:`_bytes_column`: one uint8 array (a view, no copy) per row, None where null."""
+    chunks = column.chunks if isinstance(column, pa.ChunkedArray) else [column]
+    out: list[np.ndarray | None] = []
+    for chunk in chunks:
+        valid = np.ones(len(chunk), bool) if chunk.null_count == 0 else np.asarray(chunk.is_valid().to_numpy(zero_copy_only=False))
+        if pa.types.is_list(chunk.type):
+            offsets = np.asarray(chunk.offsets.to_numpy())
+            flat = np.asarray(chunk.values.to_numpy(zero_copy_only=False))
+            out.extend(flat[offsets[i] : offsets[i + 1]] if valid[i] else None for i in range(len(chunk)))
+        else:
+            out.extend(np.frombuffer(v.as_py(), np.uint8) if valid[i] else None for i, v in enumerate(chunk))
+    return out
+
+
+def _fixed(values: np.ndarray, typ: pa.DataType) -> pa.Array:
+    """(N, *shape) float array → FixedSizeListArray of ``typ`` (row-major flattening)."""
+    n = typ.list_size
+    flat = np.ascontiguousarray(values, dtype=np.float32).reshape(-1)
+    if flat.size != values.shape[0] * n:
+        raise InputError(f"expected {n} values per row, got array of shape {values.shape}")
+    return pa.FixedSizeListArray.from_arrays(pa.array(flat, pa.float32()), n)
+
+
+def _fixed_numpy(column: pa.Array | pa.ChunkedArray, shape: Sequence[int]) -> np.ndarray:
+    """FixedSizeList<float32> column → (N, *shape) float32 array."""
+    if isinstance(column, pa.ChunkedArray):
+        column = column.combine_chunks() if column.num_chunks != 1 else column.chunk(0)
+    flat = column.flatten().to_numpy(zero_copy_only=False)
+    return np.asarray(flat, np.float32).reshape((len(column), *shape))
+
+
+def _field_shape(schema: schemas.Schema, name: str) -> tuple[int, ...]:
+    """The per-row array shape of a fixed-size list field (its ``shape`` metadata)."""
+    f = next(f for f in schema.fields if f.name == name)
+    return tuple(f.shape) if f.shape else (schemas.arrow_type(f.type).list_size,)
+
+
+def _canonical_json(value: Any, what: str) -> str:
+    def default(o: Any) -> Any:
+        if dataclasses.is_dataclass(o) and not isinstance(o, type):
+            return dataclasses.asdict(o)
+        if isinstance(o, (np.integer, np.floating, np.bool_)):
+            return o.item()
+        if isinstance(o, np.ndarray):
+            return o.tolist()
+        if isinstance(o, Path):
+            return str(o)
+        raise InputError(f"{what}: value {o!r} of type {type(o).__name__} is not JSON-serialisable; pass plain numbers, strings, lists or dataclasses")
+
+    return json.dumps(value, sort_keys=True, separators=(",", ":"), default=default, allow_nan=True)
+
+
+def _check_run(run: str) -> str:
+    run = str(run)
+    if not _RUN_NAME.match(run):
+        raise InputError(f"run name {run!r}: use 1-128 letters, digits, '_', '.', '+' or '-' (it names folders), starting with a letter or digit")
+    return run
+
+
+def default_run_name(object_name: str, policy_spec: str, seed: int) -> str:
+    """The run name ``run_rollouts`` picks when none is given: ``<object>_<policy>_s<seed>``.
+
+    A checkpoint path contributes its file stem (``runs/ppo/last.pt`` → ``last``).
+    """
+    policy = policy_spec if policy_spec in ("scripted", "random") else Path(policy_spec).stem or "checkpoint"
+    return _check_run(re.sub(r"[^A-Za-z0-9_.+-]", "-", f"{object_name}_{policy}_s{int(seed)}"))
+
+
+# =============================================================================
+# the writer
+# =============================================================================
+
+
+class RolloutWriter:
+    """Streams one run's episodes into a dataset root: step and episode tables, one MCAP per episode.
+
+    State it owns:
+
+    - the root's writer lock (:meth:`grabdata.store.Store.lock`), held from
+      construction until :meth:`finalize` or :meth:`abort`, so that no pipeline
+      stage clears its staging folder meanwhile;
+    - a staging folder ``ROOT/.staging/<hash>/`` mirroring the root's layout, where
+      every file is written until :meth:`finalize` moves them into place;
+    - one open ``pyarrow.parquet.ParquetWriter`` per table (the current part file);
+    - the current episode's steps (lists of per-step arrays; images already PNG
+      encoded): at most one episode;
+    - finished episodes not yet written as a row group: at most
+      ``row_group_rows`` step rows or ``row_group_bytes`` bytes, and
+      ``episode_group_rows`` episode rows;
+    - the staged files' relative paths (one MCAP per episode), hashed at finalize.
+
+    Memory therefore stays flat over any number of episodes (see
+    ``tools/bench/sim.py``). Lifecycle: create → (``add_step`` … → ``end_episode``)
+    per episode → ``finalize``; as a context manager a clean exit finalizes and an
+    exception aborts, leaving the root exactly as it was.
+
+    Parameters
+    ----------
+    root : dataset root (created if missing; removed again on abort if this writer created it)
+    run : run name (letters, digits, ``_ . + -``); the partition ``run=<run>``
+    env_config : GraspEnv constructor arguments, JSON-serialisable; must hold
+        ``object_name``; stored with every episode row as canonical JSON
+    policy : policy spec (``scripted``, ``random`` or a checkpoint path)
+    seed : base seed; episode ``e`` is reset with ``seed + e`` (:attr:`next_seed`)
+    dt : simulated seconds per env step (GraspEnv: ``env.model.opt.timestep *
+        env.frame_skip``, 0.01 s); the ``time`` column is ``step * dt``
+    mcap : write one MCAP file per episode
+    overwrite : replace an existing run of the same name (default: refuse)
+    inputs : name → content hash of what the run depends on (e.g. the affordance
+        table), recorded in the manifest
+    row_group_rows, row_group_bytes : step rows / bytes buffered before a row group is written
+    episode_group_rows : episode rows buffered before a row group is written
+    file_rows : step rows per part file before the next part is opened
+    lock_timeout : seconds to wait for another writer of the root (None: wait).
+        While a writer is open, other writers of the root (pipeline stages) wait.
+    """
+
+    def __init__(
+        self,
+        root: str | os.PathLike[str],
+        run: str,
+        *,
+        env_config: Mapping[str, Any],
+        policy: str,
+        seed: int,
+        dt: float = 0.01,
+        mcap: bool = True,
+        overwrite: bool = False,
+        inputs: Mapping[str, str] | None = None,
+        row_group_rows: int = ROW_GROUP_ROWS,
+        row_group_bytes: int = ROW_GROUP_BYTES,
+        episode_group_rows: int = EPISODE_GROUP_ROWS,
+        file_rows: int = FILE_ROWS,
+        lock_timeout: float | None = None,
+    ) -> None:
+        self._closed = True  # until fully constructed: __del__ and abort() have nothing to undo
+        self.run = _check_run(run)
+        if not isinstance(env_config, Mapping) or not env_config.get("object_name"):
+            raise InputError(f"run {self.run}: env_config must be a dict holding 'object_name' (the GraspEnv arguments), got {env_config!r}")
+        self.env_config = dict(env_config)
+        self.object_name = str(self.env_config["object_name"])
+        self.policy = str(policy)
+        self.seed = int(seed)
+        if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0):
+            raise InputError(f"dt must be a positive number of seconds per step, got {dt!r}")
+        self.dt = float(dt)
+        self.mcap = bool(mcap)
+        self._env_json = _canonical_json(self.env_config, f"run {self.run}: env_config")
+        self._inputs = dict(inputs or {})
+        self._row_group_rows = int(row_group_rows)
+        self._row_group_bytes = int(row_group_bytes)
+        self._episode_group_rows = int(episode_group_rows)
+        self._file_rows = int(file_rows)
+        self._step_schema = schemas.load(STEP_TABLE)
+        self._episode_schema = schemas.load(EPISODE_TABLE)
+        self._step_arrow = self._step_schema.arrow(with_partition=False)
+        self._episode_arrow = self._episode_schema.arrow(with_partition=False)
+        self._K = self._step_arrow.field("distances").type.list_size
+        self._touch_shape = _field_shape(self._step_schema, "touch_pos")
+
+        self.store = Store(root)
+        root_path = self.store.root
+        if root_path.exists() and not root_path.is_dir():
+            raise InputError(f"{root_path}: is a file, not a dataset root folder")
+        self._created_root = not root_path.exists()
+        self._check_free(overwrite)  # before locking: a refused run leaves no root behind
+        self._stack: contextlib.ExitStack | None = contextlib.ExitStack()
+        try:
+            self._stack.enter_context(self.store.lock(timeout=lock_timeout))
+            self._check_free(overwrite)  # again under the lock
+            self._staging = self.store.staging(f"{STAGE}/{self.run}")
+        except BaseException:
+            self._release()
+            raise
+        self._closed = False
+        self._config_hash = hash_config(
+            {"stage": STAGE, "env_config": json.loads(self._env_json), "policy": self.policy, "seed": self.seed, "dt": self.dt}
+        )
+        self._steps: list[dict[str, Any]] = []  # the current episode
+        self._image_shape: dict[str, tuple[int, ...]] = {}
+        self._tables: dict[str, _PartStream] = {
+            STEP_TABLE: _PartStream(self._staging, STEP_TABLE, self.run, self._step_schema, self._steps_table, file_rows=self._file_rows),
+            EPISODE_TABLE: _PartStream(self._staging, EPISODE_TABLE, self.run, self._episode_schema,
+                                       lambda rows: pa.Table.from_pylist(rows, schema=self._episode_arrow), file_rows=self._file_rows),
+        }
+        self._mcap_files: list[str] = []
+        self.episode = 0  # index of the episode being written
+        self.steps_written = 0
+
+    # --- lifecycle ---------------------------------------------------------------------
+
+    def __enter__(self) -> RolloutWriter:
+        return self
+
+    def __exit__(self, exc_type: Any, exc: Any, tb: Any) -> None:
+        if self._closed:  # finalize() or abort() was called inside the block
+            return
+        if exc_type is None:
+            self.finalize()
+        else:
+            self.abort()
+
+    def __del__(self) -> None:
+        # A writer dropped without finalize() leaves nothing behind.
+        if getattr(self, "_closed", True) is False:
+            self.abort()
+
+    @property
+    def next_seed(self) -> int:
+        """The seed to reset the env with for the episode being written: ``seed + episode``."""
+        return self.seed + self.episode
+
+    def add_step(self, obs: Mapping[str, Any], action: Any, reward: float, terminated: bool, truncated: bool, info: Mapping[str, Any]) -> None:
+        """Record one transition: ``obs`` is the observation the policy chose ``action`` from;
+        ``reward, terminated, truncated, info`` are what ``env.step(action)`` returned.
+
+        obs : dict with "proprio" (60,) float32, "distances" (K,) float32 metres, and
+            with rendering "rgb" (H, W, 3) uint8, "depth" (H, W) float32 metres,
+            "affordance" (H, W) uint8
+        action : (30,) float, in [-1, 1]
+        info : dict with "reward_terms" {"grasp", "affordance", "com"}, "grasped",
+            "lifted", "object_pos" (3,) m, "object_quat" (4,) wxyz, "hand_qpos" (30,);
+            optional "success" (last step), "palm_pos" (3,), "palm_quat" (4,) wxyz,
+            "touch_pos" (K, 3) m (NaN where absent)
+
+        Every problem with the inputs is collected and raised once as InputError.
+        """
+        self._check_open()
+        problems: list[str] = []
+
+        def vec(source: Mapping[str, Any], key: str, where: str, shape: tuple[int, ...], *, optional: bool = False) -> np.ndarray:
+            value = source.get(key) if isinstance(source, Mapping) else None
+            if value is None:
+                if not optional:
+                    problems.append(f"{where}[{key!r}] is missing (expected {shape} float)")
+                return np.full(shape, np.nan, np.float32)
+            try:
+                a = np.array(value, dtype=np.float32)  # a copy: envs may reuse their buffers between steps
+            except (TypeError, ValueError):
+                problems.append(f"{where}[{key!r}] is not numeric")
+                return np.full(shape, np.nan, np.float32)
+            if a.shape != shape:
+                problems.append(f"{where}[{key!r}] has shape {a.shape}, expected {shape}")
+                return np.full(shape, np.nan, np.float32)
+            return a
+
+        if not isinstance(obs, Mapping):
+            raise InputError(f"run {self.run}, episode {self.episode}: obs must be the env's observation dict, got {type(obs).__name__}")
+        if not isinstance(info, Mapping):
+            raise InputError(f"run {self.run}, episode {self.episode}: info must be the dict env.step returned, got {type(info).__name__}")
+        row: dict[str, Any] = {
+            "proprio": vec(obs, "proprio", "obs", (_PROPRIO_DIM,)),
+            "distances": vec(obs, "distances", "obs", (self._K,)),
+            "object_pos": vec(info, "object_pos", "info", (3,)),
+            "object_quat": vec(info, "object_quat", "info", (4,)),
+            "hand_qpos": vec(info, "hand_qpos", "info", (_ACTION_DIM,)),
+            "palm_pos": vec(info, "palm_pos", "info", (3,), optional=True),
+            "palm_quat": vec(info, "palm_quat", "info", (4,), optional=True),
+            "touch_pos": vec(info, "touch_pos", "info", self._touch_shape, optional=True),
+        }
+        a = np.array(action, dtype=np.float32)
+        if a.shape != (_ACTION_DIM,):
+            problems.append(f"action has shape {a.shape}, expected ({_ACTION_DIM},)")
+        row["action"] = a
+        terms = info.get("reward_terms")
+        if not isinstance(terms, Mapping):
+            problems.append("info['reward_terms'] is missing (expected a dict with 'grasp', 'affordance', 'com')")
+            terms = {}
+        for k in _REWARD_TERMS:
+            if k not in terms and isinstance(info.get("reward_terms"), Mapping):
+                problems.append(f"info['reward_terms'] lacks {k!r}")
+            row[f"reward_{k}"] = float(terms.get(k, math.nan))
+        for k in ("grasped", "lifted"):
+            if k not in info:
+                problems.append(f"info[{k!r}] is missing (expected bool)")
+            row[k] = bool(info.get(k, False))
+        row["success"] = None if info.get("success") is None else bool(info["success"])
+        row["reward"] = float(reward)
+        row["terminated"] = bool(terminated)
+        row["truncated"] = bool(truncated)
+        for key in IMAGE_COLUMNS:
+            image = obs.get(key)
+            if image is None:
+                row[key] = None
+                continue
+            shape = np.shape(image)
+            first = self._image_shape.setdefault(key, shape)
+            if shape != first:
+                problems.append(f"obs[{key!r}] has shape {shape}, but earlier steps of this run had {first}")
+                continue
+            try:
+                row[key] = _ENCODERS[key](image)
+                if key == "depth" and self.mcap:
+                    row["depth_view"] = encode_depth_view(image)
+            except InputError as exc:
+                problems.append(str(exc))
+        if problems:
+            raise InputError(
+                f"run {self.run}, episode {self.episode}, step {len(self._steps)}: cannot log this step:\n  - " + "\n  - ".join(problems)
+            )
+        self._steps.append(row)
+
+    def end_episode(self, *, seed: int | None = None) -> dict[str, Any]:
+        """Close the current episode: queue its rows, write its MCAP, and return its summary row.
+
+        seed : the seed the episode was reset with (default :attr:`next_seed`).
+        """
+        self._check_open()
+        T = len(self._steps)
+        if T == 0:
+            raise InputError(f"run {self.run}: end_episode() for episode {self.episode} with no steps; call add_step() first")
+        ep_seed = self.next_seed if seed is None else int(seed)
+        cols = self._episode_columns(ep_seed)
+        if self.episode == 0:
+            self._step_table(cols)  # fail on the first episode, not at the first row group, if a column does not build
+        mcap_rel = None
+        if self.mcap:
+            from grabdata.sim.recording import write_episode_mcap
+
+            mcap_rel = f"{MCAP_DIR}/{self.run}/episode_{self.episode:06d}.mcap"
+            path = self._staging / mcap_rel
+            path.parent.mkdir(parents=True, exist_ok=True)
+            meta = {"run": self.run, "episode": self.episode, "seed": ep_seed, "object": self.object_name, "policy": self.policy}
+            write_episode_mcap(path, cols, metadata=meta, touch_sites=self.env_config.get("touch_sites"), durable=False)
+            self._mcap_files.append(mcap_rel)
+        summary = self._summary(cols, ep_seed, mcap_rel)
+        queued = {k: v for k, v in cols.items() if k in self._step_arrow.names}  # depth_view is for the MCAP only
+        nbytes = sum(v.nbytes if isinstance(v, np.ndarray) else sum(len(b) for b in v if b is not None) for k, v in queued.items() if k != "success")
+        self._tables[STEP_TABLE].append(queued, T, nbytes, self._row_group_rows, self._row_group_bytes)
+        self._tables[EPISODE_TABLE].append(summary, 1, 0, self._episode_group_rows, self._row_group_bytes)
+        self._steps = []
+        self.episode += 1
+        self.steps_written += T
+        return summary
+
+    def finalize(self) -> list[Artifact]:
+        """Write what is buffered, close the tables, hash every file and commit them to the manifest.
+
+        Refuses (and aborts) when the current episode has steps that were never ended.
+        Returns the committed manifest entries.
+        """
+        self._check_open()
+        try:
+            if self._steps:
+                raise InputError(
+                    f"run {self.run}: episode {self.episode} has {len(self._steps)} steps but was never ended; "
+                    "call end_episode() before finalize()"
+                )
+            staged: list[tuple[str, str]] = []  # (relative path, table)
+            for name, stream in self._tables.items():
+                staged.extend((rel, name) for rel in stream.close())
+            staged.extend((rel, STEP_TABLE) for rel in self._mcap_files)
+            # Staged files are written without fsync (one per file costs ~20 ms here, as
+            # much as a short episode); one sync makes them all durable before the
+            # manifest names them.
+            os.sync()
+            artifacts = []
+            for rel, table in staged:
+                p = self._staging / rel
+                artifacts.append(
+                    Artifact(
+                        path=rel, table=table, schema=schemas.load(table).tag, hash=hash_file(p), size=p.stat().st_size,
+                        stage=STAGE, unit=self.run, inputs=dict(self._inputs), config_hash=self._config_hash,
+                    )
+                )
+            self.store.commit(self._staging, artifacts, replace_unit=(STAGE, self.run))
+        except BaseException:
+            self.abort()
+            raise
+        self._closed = True
+        with contextlib.suppress(OSError):
+            (self.store.root / STAGING).rmdir()  # only if empty
+        self._release()
+        return artifacts
+
+    def abort(self) -> None:
+        """Drop everything written so far and release the root; the root is left as it was."""
+        if self._closed:
+            return
+        self._closed = True
+        for stream in getattr(self, "_tables", {}).values():
+            stream.abort()
+        shutil.rmtree(self._staging, ignore_errors=True)
+        with contextlib.suppress(OSError):
+            (self.store.root / STAGING).rmdir()  # only if empty
+        self._release()
+
+    # --- internals ---------------------------------------------------------------------
+
+    def _release(self) -> None:
+        stack = getattr(self, "_stack", None)
+        if stack is not None:
+            self._stack = None
+            stack.close()
+        if self._created_root and not self.store.exists():
+            # This writer made the root and committed nothing: take it away again.
+            with contextlib.suppress(OSError):
+                (self.store.root / STAGING).rmdir()
+            with contextlib.suppress(OSError):
+                (self.store.root / LOCK).unlink()
+            with contextlib.suppress(OSError):
+                self.store.root.rmdir()
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise InputError(f"run {self.run}: the rollout writer is already finalized or aborted; create a new one")
+
+    def _check_free(self, overwrite: bool) -> None:
+        if overwrite or not self.store.exists():
+            return
+        if self.store.find(stage=STAGE, unit=self.run):
+            raise InputError(
+                f"{self.store.root}: run {self.run!r} is already there; choose another run name, or overwrite it "
+                "(RolloutWriter(..., overwrite=True), grabdata sim rollout --overwrite)"
+            )
+
+    def _episode_columns(self, ep_seed: int) -> dict[str, Any]:
+        """The current episode's steps as columns: (T,) or (T, *shape) arrays, image lists."""
+        rows = self._steps
+        T = len(rows)
+        cols: dict[str, Any] = {
+            "episode": np.full(T, self.episode, np.int32),
+            "step": np.arange(T, dtype=np.int32),
+            "time": np.arange(T, dtype=np.float64) * self.dt,
+            "seed": np.full(T, ep_seed, np.int64),
+        }
+        for key in ("proprio", "distances", "action", "object_pos", "object_quat", "hand_qpos", "palm_pos", "palm_quat", "touch_pos"):
+            cols[key] = np.stack([r[key] for r in rows]).astype(np.float32, copy=False)
+        for key in ("reward", "reward_grasp", "reward_affordance", "reward_com"):
+            cols[key] = np.array([r[key] for r in rows], np.float32)
+        for key in ("terminated", "truncated", "grasped", "lifted"):
+            cols[key] = np.array([r[key] for r in rows], bool)
+        cols["success"] = [r["success"] for r in rows]
+        for key in IMAGE_COLUMNS:
+            cols[key] = [r[key] for r in rows]
+        cols["depth_view"] = [r.get("depth_view") for r in rows]  # MCAP only, not a column
+        return cols
+
+    def _steps_table(self, episodes: list[Mapping[str, Any]]) -> pa.Table:
+        """One Arrow table of several episodes' columns (as queued by end_episode)."""
+        if len(episodes) == 1:
+            return self._step_table(episodes[0])
+        cols: dict[str, Any] = {}
+        for key, first in episodes[0].items():
+            if isinstance(first, np.ndarray):
+                cols[key] = np.concatenate([e[key] for e in episodes])
+            else:
+                cols[key] = [v for e in episodes for v in e[key]]
+        return self._step_table(cols)
+
+    def _step_table(self, cols: Mapping[str, Any]) -> pa.Table:
+        arrays = []
+        for f in self._step_arrow:
+            value = cols[f.name]  # (cols may hold more, e.g. depth_view)
+            if f.name in IMAGE_COLUMNS:
+                arrays.append(_bytes_column(value, f.type))
+            elif pa.types.is_fixed_size_list(f.type):
+                arrays.append(_fixed(value, f.type))
+            elif f.name == "success":
+                arrays.append(pa.array(value, pa.bool_()))
+            else:
+                arrays.append(pa.array(value, f.type))
+        return self._step_schema.validate(pa.Table.from_arrays(arrays, schema=self._step_arrow))
+
+    def _summary(self, cols: Mapping[str, Any], ep_seed: int, mcap_rel: str | None) -> dict[str, Any]:
+        success = cols["success"][-1]
+        z = cols["object_pos"][:, 2]
+        return {
+            "episode": self.episode,
+            "seed": ep_seed,
+            "object": self.object_name,
+            "policy": self.policy,
+            "env_config": self._env_json,
+            "length": len(cols["step"]),
+            "return": float(cols["reward"].astype(np.float64).sum()),
+            "return_grasp": float(cols["reward_grasp"].astype(np.float64).sum()),
+            "return_affordance": float(cols["reward_affordance"].astype(np.float64).sum()),
+            "return_com": float(cols["reward_com"].astype(np.float64).sum()),
+            "success": bool(success) if success is not None else False,
+            "lifted": bool(cols["lifted"].any()),
+            "grasped_steps": int(cols["grasped"].sum()),
+            "terminated": bool(cols["terminated"][-1]),
+            "truncated": bool(cols["truncated"][-1]),
+            "final_distance": float(np.mean(cols["distances"][-1])),
+            "lift_height": float(np.nanmax(z) - z[0]) if np.isfinite(z).any() else math.nan,
+            "mcap": mcap_rel,
+        }
+
+
+def _leaf_paths(arrow_schema: pa.Schema) -> dict[str, list[str]]:
+    """Field name → its Parquet leaf column paths (``"proprio"`` → ``["proprio.list.element"]``)."""
+    buf = pa.BufferOutputStream()
+    pq.write_table(arrow_schema.empty_table(), buf)
+    meta = pq.read_metadata(pa.BufferReader(buf.getvalue()))
+    out: dict[str, list[str]] = {name: [] for name in arrow_schema.names}
+    for i in range(meta.num_columns):
+        path = meta.schema.column(i).path
+        out[path.split(".", 1)[0]].append(path)
+    return out
+
+
+class _PartStream:
+    """One table of one run, streamed into part files ``<table>/run=<run>/part-NNNNN.parquet`` in staging.
+
+    State it owns: the open ParquetWriter of the current part, the rows written to
+    it, and the queue of items (one episode's columns, or one episode row) not yet
+    written as a row group; ``build(items)`` turns a queue into one Arrow table.
+    """
+
+    def __init__(self, staging: Path, table: str, run: str, schema: schemas.Schema, build: Callable[[list], pa.Table], *, file_rows: int) -> None:
+        self._build = build
+        self._staging = staging
+        self._folder = f"{table}/run={run}"
+        self._schema = schema
+        self._arrow = schema.arrow(with_partition=False)
+        self._file_rows = file_rows
+        self._writer: pq.ParquetWriter | None = None
+        self._rows_in_file = 0
+        self._queue: list[Any] = []
+        self._queued_rows = 0
+        self._queued_bytes = 0
+        self.parts: list[str] = []
+        # Per-column writer options are keyed by Parquet leaf paths ("proprio.list.element"),
+        # not by field names: a name that matches no path silently gets the default
+        # (no compression). PNG bytes are compressed already: a binary column is stored as
+        # it is; a list<uint8> one (schema.py has no binary type yet) still needs zstd,
+        # since Parquet stores each uint8 in a 4-byte INT32.
+        leaves = _leaf_paths(self._arrow)
+        opts = parquet._column_options(schema)
+        stored_raw = {f.name for f in self._arrow if f.name in IMAGE_COLUMNS and pa.types.is_binary(f.type)}
+        codec, level = parquet.PARQUET_OPTIONS["compression"], parquet.PARQUET_OPTIONS["compression_level"]
+        self._options = dict(
+            compression={p: ("none" if n in stored_raw else codec) for n, ps in leaves.items() for p in ps},
+            compression_level={p: level for n, ps in leaves.items() if n not in stored_raw for p in ps},
+            use_dictionary=[p for n in opts["use_dictionary"] for p in leaves[n]],
+            write_statistics=[p for n in opts["write_statistics"] if n not in IMAGE_COLUMNS for p in leaves[n]],
+        )
+
+    def append(self, item: Any, rows: int, nbytes: int, max_rows: int, max_bytes: int) -> None:
+        self._queue.append(item)
+        self._queued_rows += rows
+        self._queued_bytes += nbytes
+        if self._queued_rows >= max_rows or self._queued_bytes >= max_bytes:
+            self.flush()
+
+    def flush(self) -> None:
+        if not self._queue:
+            return
+        table = self._build(self._queue)
+        self._queue, self._queued_rows, self._queued_bytes = [], 0, 0
+        if self._writer is not None and self._rows_in_file >= self._file_rows:
+            self._close_part()
+        if self._writer is None:
+            self._open_part()
+        self._writer.write_table(table, row_group_size=max(1, table.num_rows))
+        self._rows_in_file += table.num_rows
+
+    def close(self) -> list[str]:
+        """Flush, close the last part (an empty part when nothing was written) and return every part's path."""
+        self.flush()
+        if self._writer is None and not self.parts:
+            self._open_part()
+        self._close_part()
+        return list(self.parts)
+
+    def abort(self) -> None:
+        self._queue = []
+        if self._writer is not None:
+            with contextlib.suppress(Exception):
+                self._writer.close()
+            self._writer = None
+
+    def _open_part(self) -> None:
+        rel = f"{self._folder}/part-{len(self.parts):05d}.parquet"
+        path = self._staging / rel
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self._writer = pq.ParquetWriter(path, self._arrow, **self._options)
+        self.parts.append(rel)
+        self._rows_in_file = 0
+
+    def _close_part(self) -> None:
+        if self._writer is not None:  # made durable by RolloutWriter.finalize's sync
+            self._writer.close()
+            self._writer = None
+
+
+# =============================================================================
+# driving the environment
+# =============================================================================
+
+
+def run_rollouts(
+    root: str | os.PathLike[str],
+    *,
+    object_name: str,
+    policy_spec: str,
+    episodes: int,
+    seed: int = 0,
+    run: str | None = None,
+    render: bool = True,
+    noise: Any = None,
+    progress: bool = True,
+    env_kwargs: Mapping[str, Any] | None = None,
+    mcap: bool = True,
+    overwrite: bool = False,
+    rrd: str | os.PathLike[str] | None = None,
+    rrd_episodes: int | None = None,
+) -> dict[str, Any]:
+    """Roll ``policy_spec`` out in a GraspEnv for ``episodes`` episodes and log them as run ``run``.
+
+    Parameters
+    ----------
+    root : dataset root; affordances are read from its ``affordance`` table when
+        it has one for ``object_name`` (else the geometric fallback is used)
+    object_name : catalog object (grabdata.objects.list_objects())
+    policy_spec : "scripted", "random" or a checkpoint path (grabdata.sim.policies.load_policy)
+    episodes : number of episodes (>= 1); episode e is reset with seed + e
+    run : run name (default :func:`default_run_name`)
+    render : render RGB, depth and affordance images (off: state observations only, much faster)
+    noise : None, True (B.3 defaults, seeded with ``seed``) or a grabdata.sim.noise.NoiseConfig
+    env_kwargs : further GraspEnv arguments (episode_steps, image_size, reward, mass, scale ...)
+    rrd : folder for rerun recordings of the episodes (<rrd>/<run>_episode_NNNNNN.rrd)
+    rrd_episodes : record only the first this many episodes (default: all)
+
+    Returns a JSON-able summary: run, counts, success and lift rates, mean return,
+    steps/s, and the paths written.
+    """
+    if int(episodes) < 1:
+        raise InputError(f"episodes must be >= 1, got {episodes}")
+    from grabdata.sim.env import GraspEnv
+    from grabdata.sim.policies import load_policy
+
+    run = _check_run(run) if run is not None else default_run_name(object_name, policy_spec, seed)
+    root = Path(root)
+    affordance, inputs, affordance_source = _affordance_for(root, object_name)
+    noise_config = _noise_config(noise, seed)
+    kwargs = dict(env_kwargs or {})
+    try:
+        env = GraspEnv(object_name, affordance=affordance, render=render, noise=noise_config, **kwargs)
+    except KeyError as exc:  # unknown catalog object
+        raise InputError(str(exc.args[0]) if exc.args else str(exc)) from None
+    try:
+        policy = load_policy(policy_spec, env, seed=int(seed))
+        base = env.unwrapped
+        env_config = {
+            "object_name": object_name,
+            "render": bool(render),
+            "noise": None if noise_config is None else dataclasses.asdict(noise_config),
+            "affordance": affordance_source,
+            **{k: v for k, v in kwargs.items()},
+        }
+        touch_sites = getattr(base, "touch_sites", None)
+        if touch_sites is not None:
+            env_config["touch_sites"] = [str(s) for s in touch_sites]
+        dt = float(base.model.opt.timestep * base.frame_skip)  # simulated seconds per env step
+        t0 = time.perf_counter()
+        returns: list[float] = []
+        successes = lifts = steps = 0
+        with RolloutWriter(root, run, env_config=env_config, policy=policy_spec, seed=seed, dt=dt, mcap=mcap, overwrite=overwrite, inputs=inputs) as writer, _progress(progress, episodes, run) as bar:
+            for _ in range(int(episodes)):
+                obs, info = env.reset(seed=writer.next_seed)
+                policy.reset(obs, info)
+                while True:
+                    action = policy.act(obs, info)
+                    next_obs, reward, terminated, truncated, info = env.step(action)
+                    writer.add_step(obs, action, reward, terminated, truncated, info)
+                    obs = next_obs
+                    if terminated or truncated:
+                        break
+                row = writer.end_episode()
+                returns.append(row["return"])
+                successes += row["success"]
+                lifts += row["lifted"]
+                steps += row["length"]
+                bar.advance(f"return {row['return']:.2f}  success {successes}/{len(returns)}")
+        seconds = time.perf_counter() - t0
+    finally:
+        env.close()
+    recordings: list[str] = []
+    if rrd is not None:
+        from grabdata.sim.recording import write_episode_rrd
+
+        folder = Path(rrd)
+        folder.mkdir(parents=True, exist_ok=True)
+        for e in range(int(episodes) if rrd_episodes is None else min(int(episodes), int(rrd_episodes))):
+            recordings.append(str(write_episode_rrd(root, run, e, folder / f"{run}_episode_{e:06d}.rrd")))
+    return {
+        "root": str(root),
+        "run": run,
+        "object": object_name,
+        "policy": policy_spec,
+        "episodes": int(episodes),
+        "steps": steps,
+        "seed": int(seed),
+        "render": bool(render),
+        "noise": noise_config is not None,
+        "affordance": affordance_source,
+        "success_rate": successes / len(returns),
+        "lifted_rate": lifts / len(returns),
+        "mean_return": float(np.mean(returns)),
+        "seconds": round(seconds, 3),
+        "steps_per_s": round(steps / seconds, 1) if seconds > 0 else None,
+        "tables": {t: f"{t}/run={run}" for t in (STEP_TABLE, EPISODE_TABLE)},
+        "mcap": f"{MCAP_DIR}/{run}" if mcap else None,
+        "recordings": recordings,
+    }
+
+
+def _affordance_for(root: Path, object_name: str) -> tuple[Any, dict[str, str], str]:
+    """(Affordance, manifest inputs, source): the root's human affordance when it has one, else the geometric fallback.
+
+    source is the Affordance's own ``source`` ("contact" for human contact, "geometric").
+    """
+    from grabdata import affordance as aff
+
+    store = Store(root)
+    entries = [e for e in store.find(table="affordance") if f"object={object_name}/" in e.path] if store.exists() else []
+    if entries:
+        try:
+            found = aff.load_affordance(root, object_name)
+        except (GrabdataError, ImportError, FileNotFoundError):  # no all-intents row for this object
+            found = None
+        if found is not None:
+            return found, {f"affordance:{e.path}": e.hash for e in entries}, str(getattr(found, "source", "contact"))
+    fallback = aff.geometric_affordance(object_name)
+    return fallback, {}, str(getattr(fallback, "source", "geometric"))
+
+
+def _noise_config(noise: Any, seed: int) -> Any:
+    if noise is None or noise is False:
+        return None
+    from grabdata.sim.noise import NoiseConfig
+
+    if noise is True:
+        return NoiseConfig(seed=int(seed))
+    if isinstance(noise, NoiseConfig):
+        return noise
+    raise InputError(f"noise must be None, True or a grabdata.sim.noise.NoiseConfig, got {noise!r}")
+
+
+class _progress:
+    """A rich progress bar over episodes (or nothing, when disabled)."""
+
+    def __init__(self, enabled: bool, total: int, run: str) -> None:
+        self._enabled, self._total, self._run = enabled, total, run
+
+    def __enter__(self) -> _progress:
+        if self._enabled:
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+            self._bar = Progress(
+                TextColumn(f"[bold]rollout[/bold] {self._run}"), BarColumn(), MofNCompleteColumn(),
+                TimeElapsedColumn(), TimeRemainingColumn(), TextColumn("{task.fields[last]}"), transient=False,
+            )
+            self._bar.__enter__()
+            self._task = self._bar.add_task("rollout", total=self._total, last="")
+        return self
+
+    def advance(self, text: str) -> None:
+        if self._enabled:
+            self._bar.update(self._task, advance=1, last=text)
+
+    def __exit__(self, *exc: Any) -> None:
+        if self._enabled:
+            self._bar.__exit__(*exc)
+
+
+# =============================================================================
+# readers
+# =============================================================================
+
+
+def list_runs(root: str | os.PathLike[str]) -> list[str]:
+    """Names of the rollout runs recorded in ``root``'s manifest, sorted."""
+    return sorted({a.unit for a in Store(root).find(stage=STAGE)})
+
+
+def _run_files(root: str | os.PathLike[str], run: str, table: str) -> list[Path]:
+    store = Store(root)
+    if not store.exists():
+        raise InputError(f"{store.root}: no manifest.json; is this a grabdata root? (write rollouts with 'grabdata sim rollout --root {store.root}')")
+    rels = sorted(a.path for a in store.find(stage=STAGE, unit=str(run), table=table) if a.path.endswith(".parquet"))
+    if not rels:
+        runs = list_runs(root)
+        raise InputError(f"{store.root}: no rollout run {run!r}; runs here: {', '.join(runs) or 'none'}")
+    return [store.root / r for r in rels]
+
+
+def _with_run(table: pa.Table, run: str) -> pa.Table:
+    """``table`` with the partition column ``run`` first (read_table adds it from the folder name)."""
+    if "run" in table.column_names:
+        table = table.drop_columns(["run"])
+    return table.add_column(0, pa.field("run", pa.string(), nullable=False), pa.array([str(run)] * table.num_rows, pa.string()))
+
+
+def _read_part(path: Path, table: str, *, columns: Sequence[str] | None = None, filt: Any = None) -> pa.Table:
+    """One part file, projected before reading when it is of the current version (images are not read unless asked)."""
+    tag, by = parquet.read_schema_tag(path)
+    name, version = schemas.check_readable(tag, written_by=by, origin=str(path))
+    if name != table:
+        raise InputError(f"{path}: holds table {name!r}, expected {table!r}")
+    latest = schemas.load(table)
+    if version != latest.version or columns is None:
+        return parquet.read_table(path, table, filter=filt, columns=None if columns is None else [c for c in columns if c != "run"])
+    names = [c for c in columns if c != "run"]
+    part = pq.read_table(path, columns=names, filters=filt, partitioning=None)
+    return part.select(names)
+
+
+def read_steps(
+    root: str | os.PathLike[str],
+    run: str,
+    *,
+    episodes: Sequence[int] | None = None,
+    columns: Sequence[str] | None = None,
+) -> pa.Table:
+    """The ``rollout_step`` rows of ``run`` (with its ``run`` column first), optionally only some episodes and columns.
+
+    Only the requested columns are read from disk. Images stay encoded (PNG bytes;
+    :func:`decode_rgb` and friends decode them).
+    """
+    files = _run_files(root, run, STEP_TABLE)
+    filt = None if episodes is None else pc.field("episode").isin(pa.array([int(e) for e in episodes], pa.int32()))
+    parts = [_read_part(f, STEP_TABLE, columns=columns, filt=filt) for f in files]
+    table = pa.concat_tables(parts) if len(parts) > 1 else parts[0]
+    table = _with_run(table, run)
+    return table.select(list(columns)) if columns else table
+
+
+def read_episodes(root: str | os.PathLike[str], run: str) -> pandas.DataFrame:
+    """The ``rollout_episode`` rows of ``run`` as a pandas DataFrame, one row per episode, sorted by episode."""
+    files = _run_files(root, run, EPISODE_TABLE)
+    parts = [parquet.read_table(f, EPISODE_TABLE) for f in files]
+    table = pa.concat_tables(parts) if len(parts) > 1 else parts[0]
+    table = _with_run(table, run)
+    return table.to_pandas().sort_values("episode", kind="stable").reset_index(drop=True)
+
+
+def read_arrays(root: str | os.PathLike[str], run: str, *, episodes: Sequence[int] | None = None) -> dict[str, np.ndarray]:
+    """The state columns of ``run`` as stacked numpy arrays (no images), N = number of steps.
+
+    Returns episode (N,) int32, step (N,) int32, proprio (N, 60) float32, distances
+    (N, K) float32 m, action (N, 30) float32, reward (N,) float32, terminated,
+    truncated, grasped, lifted (N,) bool, object_pos (N, 3), object_quat (N, 4)
+    wxyz, hand_qpos (N, 30), palm_pos (N, 3), palm_quat (N, 4), touch_pos (N, K, 3).
+    """
+    s = schemas.load(STEP_TABLE)
+    names = [f.name for f in s.fields if f.name not in IMAGE_COLUMNS]
+    table = read_steps(root, run, episodes=episodes, columns=names)
+    out: dict[str, np.ndarray] = {}
+    for f in s.fields:
+        if f.name in IMAGE_COLUMNS:
+            continue
+        col = table.column(f.name)
+        if f.type.startswith("fixed_size_list"):
+            out[f.name] = _fixed_numpy(col, f.shape or (col.type.list_size,))
+        elif f.name == "success":
+            out[f.name] = np.array([v is True for v in col.to_pylist()], bool)
+        else:
+            out[f.name] = col.to_numpy()
+    return out
+
+
+def iter_transitions(root: str | os.PathLike[str], run: str, *, images: bool = True, batch_rows: int = 256) -> Iterator[dict[str, Any]]:
+    """Yield ``run``'s steps in order as numpy dicts, streaming (a batch of rows in memory at a time).
+
+    Each item: ``episode`` int, ``step`` int, ``obs`` {"proprio" (60,) float32,
+    "distances" (K,) float32 m, and with ``images`` where recorded "rgb" (H, W, 3)
+    uint8, "depth" (H, W) float32 m, "affordance" (H, W) uint8} — the observation
+    the action was chosen from — ``action`` (30,) float32, ``reward`` float,
+    ``reward_terms`` {"grasp", "affordance", "com"}, ``terminated``, ``truncated``,
+    ``grasped``, ``lifted`` bool, ``object_pos`` (3,), ``object_quat`` (4,) wxyz.
+    """
+    s = schemas.load(STEP_TABLE)
+    by_name = {f.name: f for f in s.fields}
+    wanted = [f.name for f in s.fields if images or f.name not in IMAGE_COLUMNS]
+    for path in _run_files(root, run, STEP_TABLE):
+        tag, by = parquet.read_schema_tag(path)
+        name, version = schemas.check_readable(tag, written_by=by, origin=str(path))
+        if name != STEP_TABLE:
+            raise InputError(f"{path}: holds table {name!r}, expected {STEP_TABLE!r}")
+        pf = pq.ParquetFile(path)
+        if version == s.version:
+            batches = (pa.Table.from_batches([b]) for b in pf.iter_batches(batch_size=batch_rows, columns=wanted))
+        else:  # an older file: migrate it whole (old versions are small, hand-written runs)
+            batches = iter([schemas.migrate(pf.read(), tag, written_by=by, origin=str(path)).select(wanted)])
+        for table in batches:
+            n = table.num_rows
+            arr = {k: _fixed_numpy(table.column(k), by_name[k].shape) for k in ("proprio", "distances", "action", "object_pos", "object_quat")}
+            plain = {k: table.column(k).to_numpy() for k in ("episode", "step", "reward", "reward_grasp", "reward_affordance", "reward_com",
+                                                              "terminated", "truncated", "grasped", "lifted")}
+            imgs = {k: _bytes_values(table.column(k)) for k in IMAGE_COLUMNS if k in wanted}
+            for i in range(n):
+                obs: dict[str, np.ndarray] = {"proprio": arr["proprio"][i], "distances": arr["distances"][i]}
+                for k, values in imgs.items():
+                    if values[i] is not None:
+                        obs[k] = _DECODERS[k](values[i])
+                yield {
+                    "episode": int(plain["episode"][i]),
+                    "step": int(plain["step"][i]),
+                    "obs": obs,
+                    "action": arr["action"][i],
+                    "reward": float(plain["reward"][i]),
+                    "reward_terms": {k: float(plain[f"reward_{k}"][i]) for k in _REWARD_TERMS},
+                    "terminated": bool(plain["terminated"][i]),
+                    "truncated": bool(plain["truncated"][i]),
+                    "grasped": bool(plain["grasped"][i]),
+                    "lifted": bool(plain["lifted"][i]),
+                    "object_pos": arr["object_pos"][i],
+                    "object_quat": arr["object_quat"][i],
+                }
