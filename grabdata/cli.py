@@ -251,6 +251,7 @@ def contact(
     root: Annotated[Path, typer.Argument(help="Root with body_pose and object_pose (fitted, or a capture's truth root).")],
     exact: Annotated[bool, typer.Option("--exact", help="Brute-force exact distances (the slow reference; seconds per frame).")] = False,
     contact_distance: Annotated[float, typer.Option(help="A vertex this close (m) to the other surface, or inside it, is in contact.")] = 0.0045,
+    rings: Annotated[bool, typer.Option("--rings/--no-rings", help="The S.7 ring filter: drop contact on inner surfaces (a cup's inner wall) behind a finger pushed through.")] = True,
     executor: ExecutorOpt = "local",
     address: AddressOpt = None,
     workers: WorkersOpt = None,
@@ -258,7 +259,7 @@ def contact(
     """Annotate per-vertex hand–object contact, part labels and penetration for every sequence of ROOT."""
     if not root.is_dir():
         raise _fail(InputError(f"{root}: no such folder"))
-    config = {"pipeline": {"stages": ["contact"]}, "contact": {"exact": exact, "contact_distance": contact_distance}}
+    config = {"pipeline": {"stages": ["contact"]}, "contact": {"exact": exact, "contact_distance": contact_distance, "rings": rings}}
     _exit_if_failed(_run_stages(root, config, executor, workers, address))
 
 
@@ -310,10 +311,422 @@ app.add_typer(sim_app, name="sim")
 # --- contact statistics and plots (issue 5): `grabdata stats` ---
 
 
+@app.command()
+def stats(
+    root: Annotated[Path, typer.Argument(help="Root with contact tables (after `grabdata contact ROOT`).")],
+    plots: Annotated[Optional[Path], typer.Option("--plots", help="Folder for the PNGs (penetration, heatmaps, likelihoods, sensitivity).")] = None,
+    json_out: Annotated[Optional[Path], typer.Option("--json", help="Write the numbers as JSON here ('-' prints them).")] = None,
+    intent: Annotated[str, typer.Option(help="Intent of the S.5 penetration numbers ('all' for every sequence).")] = "use",
+    lift: Annotated[float, typer.Option("--lift", help="H: metres the object must be above its initial height for a contact frame (S.9.1: 0.005).")] = 0.005,
+    finger_vertices: Annotated[int, typer.Option("--finger-vertices", help="C: object vertices a finger must touch to count (1 = any; S.9.1 uses 50).")] = 1,
+) -> None:
+    """Contact statistics of ROOT: S.5 penetration numbers, Fig. S.2 plots, hand/object heatmaps, per-finger likelihoods, S.11 sensitivity."""
+    from grabdata.contact.stats import contact_stats, dumps
+
+    try:
+        report = contact_stats(root, plots, intent=intent, H=lift, C=finger_vertices)
+    except GrabdataError as exc:
+        raise _fail(exc) from None
+    text = dumps(report)
+    if json_out is not None and str(json_out) == "-":
+        out.print(text, end="", highlight=False, markup=False)
+    elif json_out is not None:
+        from grabdata.io.atomic import atomic_path
+
+        with atomic_path(json_out) as tmp:
+            tmp.write_text(text)
+    pen = report["penetration"]["mean"]
+    shares = report["penetration"]["max"]["share_at_or_under_mm"]
+    if pen["mean_mm"] is not None:
+        console.print(f"penetration ({report['penetration']['intent']}, {report['penetration']['rows']} hand-frames): "
+                      f"mean {pen['mean_mm']:.2f} ± {pen['std_mm']:.2f} mm; max ≤ 3.5/4.0/4.5/5.8 mm in "
+                      + "/".join(f"{100 * v:.1f}" for v in shares.values()) + " % of them", highlight=False)
+    if plots is not None:
+        console.print(f"wrote {len(report['plots'])} plots to {plots}", highlight=False)
+
+
 # --- GrabNet (issue 6): `grabdata split`, `train grabnet`, `eval grabnet`, `grasp` ---
 
 
+@app.command()
+def split(
+    root: Annotated[Path, typer.Argument(help="Root with contact, body_pose and object_pose tables (after `grabdata contact`).")],
+    config: Annotated[Optional[Path], typer.Option("--config", "-c", help="Pipeline TOML whose [split] table sets thresholds, held-out objects and the basis (default: the paper's values).")] = None,
+    mirror: Annotated[bool, typer.Option("--mirror", help="Also mirror left-hand grasps to right hands (S.9.1 augmentation).")] = False,
+    json_out: Annotated[Optional[Path], typer.Option("--json", help="Also write the counts as JSON here.")] = None,
+    executor: ExecutorOpt = "local",
+    address: AddressOpt = None,
+    workers: WorkersOpt = None,
+) -> None:
+    """GrabNet frames: S.9.1 filters, object-held-out splits, BPS → ROOT/grabnet_frame, ROOT/grabnet_filter.
+
+    Examples: `grabdata split data`, `grabdata split data --config pipelines/grab.toml --mirror`.
+    """
+    import tomllib
+
+    if not root.is_dir():
+        raise _fail(InputError(f"{root}: no such folder"))
+    params: dict = {}
+    if config is not None:
+        if not config.is_file():
+            raise _fail(InputError(f"{config}: no such pipeline config; see pipelines/grab.toml"))
+        try:
+            params = dict(tomllib.loads(config.read_text()).get("split", {}))
+        except tomllib.TOMLDecodeError as exc:
+            raise _fail(InputError(f"{config}: not valid TOML ({exc})")) from None
+    if mirror:
+        params["mirror"] = True
+    _exit_if_failed(_run_stages(root, {"pipeline": {"stages": ["split"]}, "split": params}, executor, workers, address))
+    from grabdata.splits.stage import summarize
+
+    try:
+        summary = summarize(root)
+    except GrabdataError as exc:
+        raise _fail(exc) from None
+    table = Table("split", "objects", "sequences", "kept frames", "of them mirrored")
+    for name, s in summary["splits"].items():
+        table.add_row(name, ", ".join(s["objects"]) or "-", str(s["sequences"]), str(s["kept"] + s["kept_mirrored"]),
+                      str(s["kept_mirrored"]))
+    out.print(table)
+    hands = list(summary["reasons"])
+    reasons = Table("first failing rule", *(h if h == "right" else "left→right (mirrored)" for h in hands),
+                    title="frames by outcome")
+    for reason in summary["reasons"][hands[0]]:
+        reasons.add_row(reason, *(str(summary["reasons"][h][reason]) for h in hands))
+    out.print(reasons)
+    if json_out:
+        json_out.write_text(json.dumps(summary, indent=2) + "\n")
+
+
+# GrabNet model side (issue 6): `train grabnet`, `eval grabnet`, `grasp` (grabdata.train.grabnet, grabdata.grabnet).
+
+
+@train_app.command("grabnet")
+def train_grabnet_cmd(
+    root: Annotated[Path, typer.Argument(help="Root with grabnet_frame splits (after `grabdata split`).")],
+    out_dir: Annotated[Path, typer.Option("--out", help="Folder for checkpoints, loss tables and plots.")] = Path("grabnet-model"),
+    epochs: Annotated[int, typer.Option(help="Most epochs per net (early stopping after 8 without a better val loss).")] = 100,
+    device: Annotated[str, typer.Option(help="cpu or cuda.")] = "cpu",
+    batch_size: Annotated[int, typer.Option(help="Frames per step.")] = 64,
+    net: Annotated[str, typer.Option(help="coarsenet, refinenet or both (trained separately, S.9.3).")] = "both",
+    lr: Annotated[float, typer.Option(help="Adam learning rate (S.9.3: 5e-4).")] = 5e-4,
+    seed: Annotated[int, typer.Option(help="Seed of weights, batch order, latents, dropout and noise.")] = 0,
+    threads: Annotated[int, typer.Option(help="torch threads on the CPU (results are reproducible for a fixed count).")] = 1,
+) -> None:
+    """Train GrabNet (CoarseNet cVAE + RefineNet) on ROOT's train split, validating on val.
+
+    Examples: `grabdata train grabnet data --epochs 20 --out runs/grabnet`, `... --device cuda --batch-size 256`.
+    """
+    from grabdata.train.grabnet import NETS, TrainConfig, train_grabnet
+
+    if not root.is_dir():
+        raise _fail(InputError(f"{root}: no such folder"))
+    nets = NETS if net == "both" else (net,)
+    try:
+        cfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, seed=seed, device=device, threads=threads)
+        results = train_grabnet(root, out_dir, cfg, nets=nets, console=console)
+    except GrabdataError as exc:
+        raise _fail(exc) from None
+    table = Table("net", "epochs", "best epoch", "best loss", "stopped early", "samples/s", "checkpoint")
+    for r in results.values():
+        table.add_row(r.net, str(r.epochs_run), str(r.best_epoch), f"{r.best_val:.4g}", str(r.stopped_early),
+                      f"{r.samples_per_s:.1f}", str(r.checkpoint))
+    out.print(table)
+
+
+@eval_app.command("grabnet")
+def eval_grabnet_cmd(
+    root: Annotated[Path, typer.Argument(help="Root with grabnet_frame splits.")],
+    model: Annotated[Path, typer.Option("--model", help="Folder with coarsenet.pt and refinenet.pt (train grabnet --out).")] = Path("grabnet-model"),
+    json_out: Annotated[Optional[Path], typer.Option("--json", help="Write the figures as JSON here.")] = None,
+    splits: Annotated[str, typer.Option(help="Comma-separated splits to evaluate.")] = "val,test",
+    samples: Annotated[int, typer.Option(help="Generated grasps per evaluated frame.")] = 10,
+    frames: Annotated[int, typer.Option(help="Frames per object whose generated grasps are measured.")] = 4,
+    seed: Annotated[int, typer.Option(help="Seed of the latent draws and the RefineNet noise.")] = 0,
+    device: Annotated[str, typer.Option(help="cpu or cuda.")] = "cpu",
+) -> None:
+    """GrabNet on held-out objects: vertex-to-vertex error, penetration depth and volume, contact ratio, diversity."""
+    from grabdata.grabnet.evaluate import evaluate_grabnet
+
+    if not root.is_dir():
+        raise _fail(InputError(f"{root}: no such folder"))
+    try:
+        report = evaluate_grabnet(root, model, splits=tuple(s for s in splits.split(",") if s), samples=samples,
+                                  frames_per_object=frames, seed=seed, device=device)
+    except GrabdataError as exc:
+        raise _fail(exc) from None
+    table = Table("split", "frames", "v2v mm", "refined v2v mm", "pen. mm", "pen. vol cm³", "contact", "thumb+finger", "diversity mm")
+    for name, r in report["splits"].items():
+        a = r.get("all")
+        if a is None:
+            table.add_row(name, "-", r.get("error", ""), "", "", "", "", "", "")
+            continue
+
+        def f(k, scale=1.0):
+            return "-" if a.get(k) is None else f"{scale * a[k]:.2f}"
+
+        table.add_row(name, str(a["frames"]), f("v2v_mm"), f("refined_v2v_mm"), f("penetration_mm"), f("penetration_volume_cm3"),
+                      f("contact_ratio"), f("thumb_and_finger_ratio"), f("diversity_mm"))
+    out.print(table)
+    if json_out:
+        json_out.write_text(json.dumps(report, indent=2) + "\n")
+
+
+@app.command()
+def grasp(
+    mesh: Annotated[Path, typer.Argument(help="Object mesh file (PLY, OBJ, STL: anything trimesh reads), metres unless --scale.")],
+    model: Annotated[Path, typer.Option("--model", help="Folder with coarsenet.pt and refinenet.pt.")] = Path("grabnet-model"),
+    n: Annotated[int, typer.Option("--n", help="Number of grasps.")] = 10,
+    out_dir: Annotated[Path, typer.Option("--out", help="Folder for the object, hand meshes, grasps.rrd and grasps.json.")] = Path("grasps"),
+    seed: Annotated[int, typer.Option(help="Seed of the latent draws and object rotations.")] = 0,
+    scale: Annotated[float, typer.Option(help="Multiplies the file's coordinates into metres (0.001 for mm).")] = 1.0,
+    rotate: Annotated[bool, typer.Option("--rotate/--no-rotate", help="A random object rotation per grasp (GrabNet's default).")] = True,
+    fmt: Annotated[str, typer.Option("--format", help="Hand mesh format: ply or obj.")] = "ply",
+    device: Annotated[str, typer.Option(help="cpu or cuda.")] = "cpu",
+) -> None:
+    """Generate grasps for any mesh with a trained GrabNet; write hand meshes and a rerun recording.
+
+    Example: `grabdata grasp my_cup.ply --model runs/grabnet --n 10 --out grasps/` then `rerun grasps/grasps.rrd`.
+    """
+    from grabdata.grabnet.sample import grasp_mesh
+
+    try:
+        report = grasp_mesh(mesh, model, out_dir, n=n, seed=seed, rotate=rotate, scale=scale, fmt=fmt, device=device)
+    except GrabdataError as exc:
+        raise _fail(exc) from None
+    table = Table("grasp", "fingers touching", "thumb+finger", "penetration mm", "volume cm³")
+    for i, g in enumerate(report["grasps"]):
+        table.add_row(f"{i:02d}", ", ".join(g["fingers"]) or "-", str(g["thumb_and_finger"]), f"{g['penetration_mm']:.1f}",
+                      f"{g['penetration_volume_cm3']:.2f}")
+    out.print(table)
+    out.print(f"wrote {len(report['files'])} files to {out_dir} (next: rerun {out_dir / 'grasps.rrd'})", highlight=False)
+
+
 # --- robot side (issue 7): `sim rollout`, `train policy`, `train affordance`, `eval policy` ---
+
+# ENV (issue 7): `grabdata affordance`
+
+
+@app.command()
+def affordance(
+    root: Annotated[Path, typer.Argument(help="Root with contact tables (grabdata contact).")],
+    n_points: Annotated[int, typer.Option(help="Contact targets per object, farthest-point sampled (GRAFF: 20).")] = 20,
+    high_score: Annotated[float, typer.Option(help="High-score region: vertices scoring at least this fraction of the top score.")] = 0.5,
+    per_intent: Annotated[bool, typer.Option("--per-intent/--no-per-intent", help="Also one row per intent (use, pass, ...).")] = True,
+    executor: ExecutorOpt = "local",
+    address: AddressOpt = None,
+    workers: WorkersOpt = None,
+) -> None:
+    """Per-object affordance scores and 20 contact targets from the human contact of ROOT (table `affordance`)."""
+    if not root.is_dir():
+        raise _fail(InputError(f"{root}: no such folder"))
+    config = {"pipeline": {"stages": ["affordance"]},
+              "affordance": {"n_points": n_points, "high_score": high_score, "per_intent": per_intent}}
+    _exit_if_failed(_run_stages(root, config, executor, workers, address))
+
+
+# ROLLOUT (issue 7): `grabdata sim rollout`, `grabdata sim view`
+
+
+@sim_app.command("rollout")
+def sim_rollout(
+    root: RootOpt,
+    object_name: Annotated[str, typer.Option("--object", help="Catalog object to grasp (grabdata.objects.list_objects()).")] = "mug",
+    policy: Annotated[str, typer.Option("--policy", help="scripted, random, or a checkpoint path (grabdata train policy).")] = "scripted",
+    episodes: Annotated[int, typer.Option("--episodes", "-n", help="Episodes to roll out; episode e is reset with SEED + e.")] = 10,
+    seed: Annotated[int, typer.Option(help="Base seed: the same seed writes byte-identical tables and MCAP files.")] = 0,
+    run: Annotated[Optional[str], typer.Option("--run", help="Run name, the partition run=NAME (default OBJECT_POLICY_sSEED).")] = None,
+    render: Annotated[bool, typer.Option("--render/--no-render", help="Render RGB, depth and affordance images (off: state only, ~50x faster).")] = True,
+    noise: Annotated[bool, typer.Option("--noise", help="B.3 observation and action noise (grabdata.sim.noise.NoiseConfig defaults).")] = False,
+    episode_steps: Annotated[Optional[int], typer.Option("--episode-steps", help="Steps per episode (default 200, as GRAFF).")] = None,
+    image_size: Annotated[Optional[int], typer.Option("--image-size", help="Camera image side, pixels (default 128).")] = None,
+    reward: Annotated[Optional[str], typer.Option("--reward", help="affordance (default), com or grasp.")] = None,
+    mcap: Annotated[bool, typer.Option("--mcap/--no-mcap", help="Write one MCAP file per episode (Foxglove).")] = True,
+    rrd: Annotated[Optional[Path], typer.Option("--rrd", help="Folder for rerun recordings of the episodes (open with `rerun FILE`).")] = None,
+    rrd_episodes: Annotated[Optional[int], typer.Option("--rrd-episodes", help="With --rrd: record only the first N episodes.")] = None,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing run of the same name.")] = False,
+    progress: Annotated[bool, typer.Option("--progress/--no-progress", help="Show a progress bar on stderr.")] = True,
+) -> None:
+    """Roll a policy out in the Adroit grasping env and log it: rollout_step / rollout_episode tables, MCAP per episode; prints a JSON summary.
+
+    Examples: `grabdata sim rollout --object mug --policy scripted --episodes 10 --root data`,
+    `grabdata sim rollout --policy random --episodes 1000 --no-render --root data --run random_state`.
+    """
+    from grabdata.sim.rollout import run_rollouts
+
+    env_kwargs = {k: v for k, v in (("episode_steps", episode_steps), ("image_size", image_size), ("reward", reward)) if v is not None}
+    try:
+        summary = run_rollouts(root, object_name=object_name, policy_spec=policy, episodes=episodes, seed=seed, run=run,
+                               render=render, noise=True if noise else None, progress=progress, env_kwargs=env_kwargs,
+                               mcap=mcap, overwrite=overwrite, rrd=rrd, rrd_episodes=rrd_episodes)
+    except GrabdataError as exc:
+        raise _fail(exc) from None
+    out.print_json(json.dumps(summary))
+
+
+@sim_app.command("view")
+def sim_view(
+    root: Annotated[Path, typer.Argument(help="Dataset root with logged rollouts.")],
+    run: Annotated[Optional[str], typer.Option("--run", help="Run name (default: the only run in ROOT).")] = None,
+    episode: Annotated[int, typer.Option("--episode", "-e", help="Episode index within the run.")] = 0,
+    out_path: Annotated[Optional[Path], typer.Option("--out", help="Where to write the .rrd (default ROOT/recordings/rollout/RUN/episode_NNNNNN.rrd).")] = None,
+) -> None:
+    """Write a rerun recording of one logged episode: camera images, depth, affordance map, poses and reward terms on a step timeline."""
+    from grabdata.sim.recording import write_episode_rrd
+    from grabdata.sim.rollout import list_runs
+
+    try:
+        if run is None:
+            runs = list_runs(root) if root.is_dir() else []
+            if len(runs) != 1:
+                raise InputError(f"{root}: pass --run, one of: {', '.join(runs) or 'none (log one with grabdata sim rollout)'}")
+            run = runs[0]
+        path = write_episode_rrd(root, run, episode, out_path)
+    except GrabdataError as exc:
+        raise _fail(exc) from None
+    out.print(f"wrote {path}  (open with: rerun {path})", highlight=False)
+
+
+# TRAIN (issue 7): `grabdata train policy`, `grabdata train affordance`, `grabdata eval policy`
+
+
+def _train_csv_list(text: Optional[str], cast=str) -> list:
+    if not text:
+        return []
+    try:
+        return [cast(x.strip()) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise InputError(f"cannot read {text!r} as a comma-separated list of {cast.__name__}") from None
+
+
+def _train_dump_result(result: dict, json_out: Optional[Path]) -> None:
+    doc = {k: v for k, v in result.items() if k not in ("model", "curve")}
+    text = json.dumps(doc, indent=2)
+    if json_out:
+        json_out.parent.mkdir(parents=True, exist_ok=True)
+        json_out.write_text(text + "\n")
+    out.print_json(text)
+
+
+@train_app.command("policy")
+def train_policy(
+    object_name: Annotated[str, typer.Option("--object", help="Catalog object to grasp.")] = "mug",
+    algo: Annotated[str, typer.Option("--algo", help="ppo (reinforcement learning in GraspEnv) or bc (behaviour cloning of a logged rollout run).")] = "ppo",
+    root: Annotated[Optional[Path], typer.Option("--root", "-r", help="Dataset root: its affordance table gives the targets (PPO); its rollouts are cloned (BC).")] = None,
+    run: Annotated[Optional[str], typer.Option("--run", help="BC: the rollout run to clone (grabdata sim rollout --run).")] = None,
+    steps: Annotated[int, typer.Option("--steps", help="PPO: environment steps in all.")] = 20_000,
+    envs: Annotated[int, typer.Option("--envs", help="PPO: parallel environments.")] = 4,
+    vector: Annotated[str, typer.Option("--vector", help="PPO: sync (one process) or async (one process per env).")] = "sync",
+    seed: Annotated[int, typer.Option(help="Seed: the same seed and options give the same curve and weights on the CPU.")] = 0,
+    out_dir: Annotated[Path, typer.Option("--out", help="Checkpoint folder: policy.pt, policy.json, curve.csv, curve.png, result.json.")] = Path("runs/policy"),
+    render: Annotated[bool, typer.Option("--render/--no-render", help="PPO: feed RGB, depth and affordance images to the A.2 CNN (GRAFF; ~15 steps/s on a CPU) or state only.")] = False,
+    image_keys: Annotated[str, typer.Option("--images", help="With --render: images the CNN sees, comma-separated from rgb, depth, affordance.")] = "rgb,depth,affordance",
+    episode_steps: Annotated[int, typer.Option("--episode-steps", help="PPO: steps per episode (GRAFF: 200).")] = 200,
+    reward: Annotated[str, typer.Option("--reward", help="PPO: affordance (GRAFF), com (centre-of-mass baseline) or grasp.")] = "affordance",
+    rollout_steps: Annotated[int, typer.Option("--rollout-steps", help="PPO: steps per env per update.")] = 256,
+    epochs: Annotated[Optional[int], typer.Option("--epochs", help="PPO: epochs per update (default 10); BC: epochs (default 20).")] = None,
+    lr: Annotated[Optional[float], typer.Option("--lr", help="Adam learning rate (PPO 3e-4, BC 1e-3).")] = None,
+    device: Annotated[str, typer.Option("--device", help="torch device: cpu, or cuda where there is one.")] = "cpu",
+    init: Annotated[Optional[Path], typer.Option("--init", help="PPO: start from this checkpoint (e.g. a BC one, as DAPG does).")] = None,
+    progress: Annotated[bool, typer.Option("--progress/--no-progress", help="Print one line per update.")] = True,
+) -> None:
+    """Train a grasp policy (GRAFF A.2 actor-critic) with PPO in GraspEnv, or by behaviour cloning of logged rollouts; prints a JSON summary.
+
+    Examples: `grabdata train policy --object mug --steps 20000 --envs 4 --out runs/mug`,
+    `grabdata train policy --algo bc --root data --run mug_scripted_s0 --out runs/bc`.
+    """
+    try:
+        if algo == "ppo":
+            from grabdata.train.policy import PPOConfig, train_ppo
+
+            if root is not None and not root.is_dir():
+                raise InputError(f"{root}: no such folder (leave --root out to use the geometric affordance)")
+            cfg = PPOConfig(object_name=object_name, root=str(root) if root else None, render=render,
+                            image_keys=tuple(_train_csv_list(image_keys)), episode_steps=episode_steps, reward=reward,
+                            envs=envs, vector=vector, steps=steps, rollout_steps=rollout_steps, seed=seed,
+                            device=device, out=str(out_dir), progress=progress, init=str(init) if init else None,
+                            **({"epochs": epochs} if epochs else {}), **({"lr": lr} if lr else {}))
+            result = train_ppo(cfg)
+        elif algo == "bc":
+            from grabdata.train.policy import BCConfig, train_bc
+
+            if root is None or run is None:
+                raise InputError("--algo bc needs --root ROOT and --run RUN (a run logged by `grabdata sim rollout`)")
+            cfg = BCConfig(seed=seed, device=device, out=str(out_dir), images=render, image_keys=tuple(_train_csv_list(image_keys)),
+                           **({"epochs": epochs} if epochs else {}), **({"lr": lr} if lr else {}))
+            result = train_bc(root, run, cfg)
+        else:
+            raise InputError(f"--algo {algo!r}: choose ppo or bc")
+    except GrabdataError as exc:
+        raise _fail(exc) from None
+    _train_dump_result(result, None)
+
+
+@train_app.command("affordance")
+def train_affordance_cmd(
+    objects: Annotated[str, typer.Option("--objects", help="Training objects, comma-separated.")] = "mug,cup,bowl,hammer,fryingpan,teapot",
+    holdout: Annotated[str, typer.Option("--holdout", help="Held-out objects for the IoU, comma-separated.")] = "wineglass,flashlight",
+    out_dir: Annotated[Path, typer.Option("--out", help="Model folder: affordance.pt, affordance.json, result.json, curve.png.")] = Path("runs/affordance"),
+    root: Annotated[Optional[Path], typer.Option("--root", "-r", help="Dataset root whose affordance table labels the objects it has (else geometric).")] = None,
+    views: Annotated[int, typer.Option("--views", help="Rendered views per training object.")] = 24,
+    test_views: Annotated[int, typer.Option("--test-views", help="Rendered views per held-out object.")] = 12,
+    size: Annotated[int, typer.Option("--size", help="Image side, pixels (divisible by 4).")] = 64,
+    epochs: Annotated[int, typer.Option("--epochs", help="Epochs (GRAFF A.1: 20).")] = 20,
+    lr: Annotated[float, typer.Option("--lr", help="Adam learning rate (A.1: 1e-4 for its FPN; 1e-3 suits the small U-Net).")] = 1e-3,
+    depth: Annotated[bool, typer.Option("--depth/--no-depth", help="Give the depth image as a fourth input channel.")] = False,
+    seed: Annotated[int, typer.Option(help="Seed of the viewpoints, colours and training.")] = 0,
+    device: Annotated[str, typer.Option("--device", help="torch device.")] = "cpu",
+) -> None:
+    """Train the affordance segmentation model (GRAFF A.1: Dice loss) on rendered catalog objects; prints IoU on held-out objects.
+
+    Example: `grabdata train affordance --objects mug,cup,bowl --holdout wineglass --out runs/aff`.
+    """
+    from grabdata.train.affordance import AffordanceConfig, train_affordance
+
+    try:
+        cfg = AffordanceConfig(objects=tuple(_train_csv_list(objects)), holdout=tuple(_train_csv_list(holdout)), views=views,
+                               test_views=test_views, size=size, epochs=epochs, lr=lr, depth=depth,
+                               root=str(root) if root else None, seed=seed, device=device, out=str(out_dir))
+        result = train_affordance(cfg)
+    except GrabdataError as exc:
+        raise _fail(exc) from None
+    _train_dump_result(result, None)
+
+
+@eval_app.command("policy")
+def eval_policy(
+    policy: Annotated[str, typer.Argument(help="A checkpoint folder (grabdata train policy --out), or scripted, or random.")],
+    objects: Annotated[str, typer.Option("--objects", help="Catalog objects, comma-separated.")] = "mug",
+    episodes: Annotated[int, typer.Option("--episodes", "-n", help="Episodes per cell (object × condition × mass × scale).")] = 100,
+    seed: Annotated[int, typer.Option(help="Episode e of every cell is reset with SEED + e; the same seed gives the same report.")] = 0,
+    json_out: Annotated[Optional[Path], typer.Option("--json", help="Write the report here.")] = None,
+    noisy: Annotated[bool, typer.Option("--noisy", help="Add the B.3 noisy condition (sensing, actuation, pixels).")] = False,
+    failures: Annotated[bool, typer.Option("--failures", help="Add B.3's tracking-failure condition (noise + 20-frame track freezes).")] = False,
+    masses: Annotated[Optional[str], typer.Option("--masses", help="Object masses, kg, comma-separated (B.1; default: catalog density × volume).")] = None,
+    scales: Annotated[Optional[str], typer.Option("--scales", help="Object scales, comma-separated (B.1; default 1).")] = None,
+    root: Annotated[Optional[Path], typer.Option("--root", "-r", help="Dataset root whose affordance table gives the targets.")] = None,
+    episode_steps: Annotated[int, typer.Option("--episode-steps", help="Steps per episode (GRAFF: 200; success needs ≥ 50).")] = 200,
+    stability: Annotated[bool, typer.Option("--stability/--no-stability", help="Push test (300 steps of 3 N pushes) after each successful episode.")] = True,
+    progress: Annotated[bool, typer.Option("--progress/--no-progress", help="Print one line per cell.")] = True,
+) -> None:
+    """Evaluate a policy: success, stability and affordance distance per object, condition, mass and scale (GRAFF B.1, B.3).
+
+    Examples: `grabdata eval policy scripted --objects mug,apple --episodes 100 --json eval.json`,
+    `grabdata eval policy runs/mug --objects mug --episodes 20 --noisy --masses 0.5,1,2 --scales 0.8,1,1.2`.
+    """
+    from grabdata.sim.evaluate import evaluate_policy
+
+    try:
+        conditions = ["clean"] + (["noisy"] if noisy else []) + (["failures"] if failures else [])
+        report = evaluate_policy(policy, _train_csv_list(objects), episodes=episodes, seed=seed, conditions=conditions,
+                                 masses=_train_csv_list(masses, float) or [None], scales=_train_csv_list(scales, float) or [1.0],
+                                 root=root, episode_steps=episode_steps, stability=stability, progress=progress)
+    except GrabdataError as exc:
+        raise _fail(exc) from None
+    if json_out:
+        json_out.parent.mkdir(parents=True, exist_ok=True)
+        json_out.write_text(json.dumps(report, indent=2) + "\n")
+    out.print_json(json.dumps({"policy": report["policy"], "by_condition": report["by_condition"], "overall": report["overall"]}))
 
 
 if __name__ == "__main__":  # pragma: no cover

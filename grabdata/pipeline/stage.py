@@ -76,6 +76,8 @@ def _load_stages() -> None:
     import grabdata.fit.objects_stage  # noqa: F401
     import grabdata.fit.poses_mcap  # noqa: F401
     import grabdata.ingest.stage  # noqa: F401
+    import grabdata.splits.stage  # noqa: F401
+    import grabdata.affordance.stage  # noqa: F401
 
 
 def get_stage(name: str) -> Stage:
