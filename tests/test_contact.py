@@ -283,3 +283,19 @@ def test_contact_stage_on_a_synthetic_capture(tmp_path):
         assert parts.min() >= 1 and parts.max() <= 55
     assert (c.penetration_max.fillna(0) >= 0).all()
     assert (c.n_contact == c.object_vertices.map(len)).all()
+
+    # every 4th frame only: the same rows for those frames, none for the others
+    strided = tmp_path / "strided"
+    import shutil
+
+    shutil.copytree(summary.truth, strided)
+    store2 = Store(strided)
+    rep = run_stage(cs.CONTACT, store2, {"frame_stride": 4}, executor=LocalExecutor(1), progress=False)
+    assert not rep.failed and len(rep.ran) == 1  # another config: the unit runs again
+    s4 = parquet.read_table(strided / "contact", "contact").to_pandas()
+    assert set(s4.frame) == set(range(0, summary.frames, 4))
+    key = ["model", "frame"]
+    a = c[c.frame % 4 == 0].sort_values(key).reset_index(drop=True)
+    b = s4.sort_values(key).reset_index(drop=True)
+    assert a.n_contact.tolist() == b.n_contact.tolist()
+    assert [list(x) for x in a.object_vertices] == [list(x) for x in b.object_vertices]

@@ -295,6 +295,9 @@ def run_contact(unit: WorkUnit, staging: Path, params: Mapping[str, Any]) -> tup
         raise InputError(f"[contact] ring_subset_fraction ({kw['ring_subset_fraction']}) must lie in (0, 1]; fix the pipeline config")
     if not kw["contact_distance"] < kw["band"]:
         raise InputError(f"[contact] contact_distance ({kw['contact_distance']}) must be below band ({kw['band']}); fix the pipeline config")
+    stride = int(params.get("frame_stride", 1))
+    if stride < 1:
+        raise InputError(f"[contact] frame_stride ({stride}) must be a positive integer; fix the pipeline config")
     for model in dict.fromkeys(bmodel.tolist()):
         if model not in HAND_MODELS:
             continue
@@ -302,6 +305,8 @@ def run_contact(unit: WorkUnit, staging: Path, params: Mapping[str, Any]) -> tup
         frames = np.asarray(bp.column("frame").to_numpy())[rows]
         order = np.argsort(frames, kind="stable")
         rows, frames = rows[order], frames[order]
+        keep = frames % stride == 0
+        rows, frames = rows[keep], frames[keep]
         take = lambda c: bp.column(c).take(rows)  # noqa: E731
         hand = {"global_orient": _stack(take("global_orient"), 3, "global_orient", str(bp_path)),
                 "pose": _stack(take("pose"), 45, "pose", str(bp_path)),

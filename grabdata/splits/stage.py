@@ -228,7 +228,8 @@ def read_sequence(root: Path, payload: Mapping[str, Any]) -> SequenceArrays:
         obj = get_object(name)
     except (KeyError, ValueError) as exc:
         raise InputError(f"{paths['contact']}: object {name!r} is not a catalog object ({exc})") from None
-    frames = np.unique(np.concatenate([ct.column("frame").to_numpy(), bp.column("frame").to_numpy()])).astype(np.int32)
+    # the frames the contact stage annotated (all of them, or every [contact] frame_stride-th)
+    frames = np.unique(ct.column("frame").to_numpy()).astype(np.int32)
     T = len(frames)
     if T == 0:
         raise InputError(f"{paths['contact']}: no frames; re-run the contact stage")
