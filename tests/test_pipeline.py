@@ -144,3 +144,26 @@ def test_shipped_pipeline_configs_load():
     for path in sorted((Path(__file__).parent.parent / "pipelines").glob("*.toml")):
         config = load_config(path)
         assert config["pipeline"]["stages"]
+
+
+
+def test_pool_workers_survive_a_driver_whose_torch_threads_ran(tmp_path):
+    """A forked worker that enters the driver's running OpenMP pool hangs; the pool's initializer prevents it."""
+    script = textwrap.dedent("""
+        import torch
+        from grabdata.pipeline.executors import LocalExecutor
+
+        def build_hand(i):
+            from grabdata.models.hand import HandModel
+            return float(HandModel("right").v_template.sum())
+
+        if __name__ == "__main__":
+            torch.set_num_threads(2)
+            a = torch.randn(1500, 1500)
+            (a @ a).sum()  # the driver's thread pool is now running
+            print(len(list(LocalExecutor(2).map_unordered(build_hand, [(i,) for i in range(4)]))))
+    """)
+    path = tmp_path / "drive.py"
+    path.write_text(script)
+    r = subprocess.run([sys.executable, str(path)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and r.stdout.strip() == "4", r.stderr

@@ -25,6 +25,20 @@ class Executor(Protocol):
     def close(self) -> None: ...
 
 
+def _worker_init() -> None:
+    """Start of every pool worker: one torch intra-op thread, set before any torch op.
+
+    Workers are forked from a driver whose torch (OpenMP) thread pool may already
+    be running (a synthetic capture, a fit in this process); a forked child that
+    enters that pool waits forever for threads it does not have. One thread per
+    worker is also the right split when there is a worker per core, and what the
+    stages' determinism assumes (:func:`grabdata.determinism.torch_fixed`).
+    """
+    import torch
+
+    torch.set_num_threads(1)
+
+
 class LocalExecutor:
     """A process pool over work units on this machine (the default: all cores).
 
@@ -42,7 +56,7 @@ class LocalExecutor:
             for a in args:
                 yield fn(*a)
             return
-        with ProcessPoolExecutor(max_workers=min(self.workers, len(args))) as pool:
+        with ProcessPoolExecutor(max_workers=min(self.workers, len(args)), initializer=_worker_init) as pool:
             futures = [pool.submit(fn, *a) for a in args]
             for fut in as_completed(futures):
                 yield fut.result()
