@@ -166,3 +166,13 @@ def test_cli_split_prints_counts(contact_root, tmp_path):
     cfg.write_text("[split]\nholdout = 'sometimes'\n")
     bad = CliRunner().invoke(app, ["split", str(root), "--config", str(cfg)])
     assert bad.exit_code == 2 and "holdout" in bad.output
+
+
+def test_split_reads_only_the_frames_a_strided_contact_stage_annotated(contact_root, tmp_path):
+    root = _copy(contact_root, tmp_path / "root")
+    rep = run_stage("contact", Store(root), {"frame_stride": 3}, executor=LocalExecutor(1), progress=False)
+    assert not rep.failed
+    rep = _split(root, min_finger_vertices=1)
+    assert not rep.failed, rep.failed
+    filt = parquet.read_table(root / "grabnet_filter", "grabnet_filter").to_pandas()
+    assert len(filt) and (filt.frame % 3 == 0).all()

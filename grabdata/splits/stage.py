@@ -251,8 +251,9 @@ def read_sequence(root: Path, payload: Mapping[str, Any]) -> SequenceArrays:
     for side in ("right", "left"):
         h = {k: np.full((T, w), np.nan) for k, w in (("global_orient", 3), ("pose", 45), ("transl", 3), ("betas", NUM_BETAS))}
         rows = np.flatnonzero(bmodel == f"{side}_hand")
+        k = np.array([index.get(int(f), -1) for f in bframe[rows]], dtype=np.int64)
+        rows, k = rows[k >= 0], k[k >= 0]  # poses of frames the contact stage did not annotate are not needed
         if len(rows):
-            k = np.array([index[int(f)] for f in bframe[rows]])
             for c, w in (("global_orient", 3), ("pose", 45), ("transl", 3), ("betas", NUM_BETAS)):
                 h[c][k] = _fixed(bp.column(c).take(rows), w, c, str(paths["body_pose"]))
         hands[side] = h
