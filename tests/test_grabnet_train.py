@@ -41,7 +41,7 @@ LR = 1e-4
 def root(tmp_path_factory):
     """A real grabnet_frame root: optimised grasps of two catalog objects under random rotations."""
     r = tmp_path_factory.mktemp("grabnet_root")
-    write_frames(r, "train", grasp_frames(["cubesmall"], 16, seed=0), name="cubesmall")
+    write_frames(r, "train", grasp_frames(["cubesmall"], 16, seed=0, cache_dir=r / "grasp_cache"), name="cubesmall")
     write_frames(r, "val", grasp_frames(["apple"], 8, seed=1), name="apple")
     return r
 
@@ -64,6 +64,25 @@ def trained(root, bank, tmp_path_factory):
     r = train_refinenet(GrabNetDataset(root, "train", noise=True), GrabNetDataset(root, "val", noise=True), out,
                         _config(epochs=2), bank=bank)
     return out, c, r
+
+
+def test_grasp_cache_and_frame_layouts(root):
+    """Cached grasps come back identical; yaw rotations keep objects upright; rows stay within the joint limits."""
+    from grabdata.grabnet.data import cached_grasp, yaw_rotations
+
+    files = sorted((root / "grasp_cache").glob("*.npz"))
+    assert [f.name for f in files] == ["cubesmall_s0_v1.npz"]
+    g = cached_grasp("cubesmall", 0, root / "grasp_cache")  # read back, no optimisation
+    a = grasp_frames(["cubesmall"], 16, seed=0, cache_dir=root / "grasp_cache")
+    b = GrabNetDataset(root, "train")
+    assert np.allclose(a[3]["hand_pose"], b[3]["hand_pose"].numpy()) and g.contact_parts[0] == "thumb"
+    R = yaw_rotations(50, np.random.default_rng(0))
+    assert np.allclose(R[:, 2], [0, 0, 1]) and np.allclose(np.linalg.det(R), 1.0)
+    rows = grasp_frames(["cubesmall"], 3, seed=0, cache_dir=root / "grasp_cache", rotations="yaw", every_grasp=True)
+    assert len(rows) == 3 and [r["frame"] for r in rows] == [0, 1, 2]
+    hand = HandModel("right")
+    lo, hi = hand.limit_lower.reshape(45).numpy(), hand.limit_upper.reshape(45).numpy()
+    assert all(((r["hand_pose"] >= lo - 1e-6) & (r["hand_pose"] <= hi + 1e-6)).all() for r in rows)
 
 
 def test_one_epoch_reduces_the_loss(root, bank, tmp_path):
@@ -155,6 +174,13 @@ def test_sampling_returns_valid_hands(trained, root, bank):
         assert torch.isfinite(g[k]).all(), k
     lo, hi = hand.limit_lower.reshape(45), hand.limit_upper.reshape(45)
     assert ((g["hand_pose"] >= lo - 1e-6) & (g["hand_pose"] <= hi + 1e-6)).all()
+    # the nets themselves stay (nearly) inside the joint limits (relaxed start + joint-limit term), so the
+    # clamp hardly acts: < 0.15 rad here after two tiny epochs (0.08 measured), where the flat start without
+    # the term left 1.5-2.6 rad to clamp after a full training
+    raw_g = generate(cnet, rnet, bank, hand, b.bps, b.names, b.R, seed=0, clamp=False)
+    excess = torch.relu(lo - raw_g["hand_pose"]) + torch.relu(raw_g["hand_pose"] - hi)
+    assert excess.max() < 0.15, f"sampled fingers {excess.max():.3f} rad outside the joint limits"
+    assert torch.allclose(g["clamped_rad"], excess.amax(1), atol=1e-5)
     # near the object after two tiny epochs: within reach (closest vertex < 10 cm from the surface,
     # wrist < 20 cm from the centroid; the training grasps have it at 8-13 cm)
     sd = bank.signed_distance(b.names, b.R, g["verts"])
@@ -177,7 +203,7 @@ def test_grasp_mesh_and_evaluation(trained, root, bank, tmp_path):
     report = grasp_mesh(mesh, out, tmp_path / "g", n=3, seed=0, sdf_levels=FAST_LEVELS)
     assert json.loads((tmp_path / "g" / "grasps.json").read_text()) == json.loads(json.dumps(report))
     assert len(report["grasps"]) == 3 and report["prepared"]["scale"] == 1.0
-    for f in ("object.ply", "grasp_00.ply", "grasp_02.ply", "coarse_01.ply", "grasps.rrd"):
+    for f in ("object.ply", "grasp_00.ply", "grasp_02.ply", "coarse_01.ply", "grasps.rrd", "grasps.png"):
         assert (tmp_path / "g" / f).stat().st_size > 0, f
     import trimesh
 

@@ -58,7 +58,6 @@ def cached_grasp(name: str, seed: int, cache_dir=None):
     from pathlib import Path
 
     from grabdata.capture.grasps import Grasp, synthesize_grasp
-    from grabdata.models.hand import HandModel
     from grabdata.objects import get_object
 
     path = None
@@ -144,7 +143,8 @@ ROTATION_MODES = ("so3", "yaw")
 
 def grasp_frames(objects: Sequence[str], n_per_object: int, *, seed: int = 0, grasps_per_object: int = 1,
                  finger_jitter: float = 0.03, basis: np.ndarray | None = None, cache_dir=None,
-                 rotations: str = "so3", tilt: float = 0.0, require_thumb_finger: bool = False) -> list[dict]:
+                 rotations: str = "so3", tilt: float = 0.0, require_thumb_finger: bool = False,
+                 every_grasp: bool = False) -> list[dict]:
     """Rows of real grasps of catalog ``objects`` under random rotations (see the module docstring).
 
     n_per_object: rows per object; grasps_per_object: distinct optimised
@@ -160,6 +160,11 @@ def grasp_frames(objects: Sequence[str], n_per_object: int, *, seed: int = 0, gr
     Gaussian tilt: objects as they stand on a table, GRAB's usual case).
     require_thumb_finger: drop grasps whose thumb and at least one other finger
     do not touch (S.9.1 rule iv) -- objects with none left give no rows.
+    every_grasp: each of the ``n_per_object`` rotations gets a row for *every*
+    grasp (``n_per_object x grasps`` rows per object, frames numbered
+    rotation-major): the same object pose with several grasps, as GRAB has
+    them, which is what a cVAE's latent can learn to vary; default: the
+    rows cycle through the grasps, one grasp per rotation.
     Returns a list of dicts: float32 arrays under :data:`FRAME_KEYS`, and
     ``object`` (str), ``sequence`` (str), ``frame`` (int), ``mirrored`` (False).
     Deterministic for a given seed.
@@ -186,12 +191,14 @@ def grasp_frames(objects: Sequence[str], n_per_object: int, *, seed: int = 0, gr
         R = random_rotations(n_per_object, rng) if rotations == "so3" else yaw_rotations(n_per_object, rng, tilt)
         bps = cache.encode(name, R)
         G = [_aa_to_R(g.global_orient) for g in grasps]
-        for i in range(n_per_object):
-            g = grasps[i % len(grasps)]
+        pairs = ([(i, j) for i in range(n_per_object) for j in range(len(grasps))] if every_grasp
+                 else [(i, i % len(grasps)) for i in range(n_per_object)])
+        for frame, (i, j) in enumerate(pairs):
+            g = grasps[j]
             hp = np.clip(g.hand_pose + finger_jitter * rng.standard_normal(45), lo, hi)
             rows.append({
                 "bps": bps[i].astype(np.float32),
-                "global_orient": _aa(R[i] @ G[i % len(grasps)]).astype(np.float32),
+                "global_orient": _aa(R[i] @ G[j]).astype(np.float32),
                 "hand_pose": hp.astype(np.float32),
                 "transl": (R[i] @ (g.transl - c)).astype(np.float32),
                 "betas": np.asarray(g.betas, dtype=np.float32),
@@ -199,7 +206,7 @@ def grasp_frames(objects: Sequence[str], n_per_object: int, *, seed: int = 0, gr
                 "object_centroid": c.astype(np.float32),
                 "object": name,
                 "sequence": f"synthetic_{name}_{seed}",
-                "frame": i,
+                "frame": frame,
                 "mirrored": False,
             })
     return rows

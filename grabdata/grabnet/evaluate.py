@@ -24,7 +24,8 @@ Figures per split (and per object):
   hand vertex within 4.5 mm of the surface), ``thumb_and_finger_ratio``
   (thumb and another finger both touching, S.9.1 rule iv), and
   ``diversity_mm`` (mean pairwise vertex-to-vertex distance between the
-  samples of one frame).
+  samples of one frame), ``clamped_rad`` (the largest joint-limit excess of
+  a generated hand's finger angles before the clamp, radians, mean over grasps).
 """
 
 from __future__ import annotations

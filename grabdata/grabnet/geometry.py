@@ -28,6 +28,7 @@ from grabdata.errors import InputError
 
 __all__ = [
     "MIRROR_SUFFIX",
+    "SDF_CACHE_ENV",
     "N_OBJECT_POINTS",
     "GeometryBank",
     "mirrored_object",
@@ -145,6 +146,44 @@ def object_to_hand(points: torch.Tensor, hand_verts: torch.Tensor, hand_normals:
     return sign * dist
 
 
+#: Environment variable naming a folder where object SDF grids are kept between runs.
+SDF_CACHE_ENV = "GRABDATA_SDF_CACHE"
+
+
+def _cached_sdf(obj, levels: tuple, cache_dir=None):
+    """``object_sdf(obj, levels)``, read from / written to ``cache_dir`` (or ``$GRABDATA_SDF_CACHE``) when set.
+
+    Building a 1 mm grid costs a few seconds per object; a training set of
+    40 objects spends minutes on it in every process without the cache. The
+    file name carries the object name, the levels and a digest of the mesh
+    bytes; a stale or foreign file is rebuilt.
+    """
+    import hashlib
+    import os
+    from pathlib import Path
+
+    from grabdata.objects.sdf import ObjectSDF, object_sdf
+
+    cache_dir = cache_dir or os.environ.get(SDF_CACHE_ENV)
+    if not cache_dir:
+        return object_sdf(obj, levels)
+    v = np.ascontiguousarray(obj.vertices, dtype=np.float64)
+    f = np.ascontiguousarray(obj.faces, dtype=np.int64)
+    digest = hashlib.sha256(v.tobytes() + f.tobytes() + repr(levels).encode()).hexdigest()[:16]
+    safe = "".join(ch if ch.isalnum() else "_" for ch in str(obj.name))
+    path = Path(cache_dir) / f"{safe}_{digest}.sdf"
+    if path.is_file():
+        try:
+            return ObjectSDF.from_bytes(path.read_bytes(), obj)
+        except ValueError:
+            pass
+    sdf = object_sdf(obj, levels)
+    from grabdata.io.atomic import atomic_write_bytes
+
+    atomic_write_bytes(path, sdf.to_bytes())
+    return sdf
+
+
 class ObjectGeometry:
     """One object's signed-distance grid and surface samples (state: built once, read-only after).
 
@@ -157,12 +196,13 @@ class ObjectGeometry:
     float32 tensors *centred* on the centroid (object axes).
     """
 
-    def __init__(self, obj, n_points: int = N_OBJECT_POINTS, seed: int = 0, sdf_levels: tuple | None = None) -> None:
-        from grabdata.objects.sdf import DEFAULT_LEVELS, object_sdf
+    def __init__(self, obj, n_points: int = N_OBJECT_POINTS, seed: int = 0, sdf_levels: tuple | None = None,
+                 cache_dir=None) -> None:
+        from grabdata.objects.sdf import DEFAULT_LEVELS
 
         self.name = obj.name
         self.obj = obj
-        self.sdf = object_sdf(obj, tuple(sdf_levels) if sdf_levels else DEFAULT_LEVELS)
+        self.sdf = _cached_sdf(obj, tuple(sdf_levels) if sdf_levels else DEFAULT_LEVELS, cache_dir)
         self.centroid = np.asarray(obj.centroid, dtype=np.float64)
         pts, nrm = sample_surface_normals(obj.vertices, obj.faces, int(n_points), seed)
         self.points = torch.as_tensor(pts - self.centroid, dtype=torch.float32)
@@ -176,12 +216,15 @@ class GeometryBank:
     up in the catalog (:func:`grabdata.objects.get_object`); a name ending in
     :data:`MIRROR_SUFFIX` is the mirror image of the named object.
     n_points, seed, sdf_levels: as :class:`ObjectGeometry` takes them.
+    cache_dir: folder keeping the SDF grids between runs (default
+    ``$GRABDATA_SDF_CACHE``, else none: built once per process).
     """
 
     def __init__(self, n_points: int = N_OBJECT_POINTS, seed: int = 0, objects: dict | None = None,
-                 sdf_levels: tuple | None = None) -> None:
+                 sdf_levels: tuple | None = None, cache_dir=None) -> None:
         self.n_points, self.seed = int(n_points), int(seed)
         self.sdf_levels = sdf_levels
+        self.cache_dir = cache_dir
         self._objects = dict(objects or {})
         self._geo: dict[str, ObjectGeometry] = {}
         self._dev: dict[tuple, tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = {}
@@ -203,7 +246,7 @@ class GeometryBank:
                     obj = get_object(name)
                 except (KeyError, ValueError) as exc:
                     raise InputError(f"object {name!r} is neither a catalog object nor a registered mesh ({exc})") from None
-            self._geo[name] = ObjectGeometry(obj, self.n_points, self.seed, self.sdf_levels)
+            self._geo[name] = ObjectGeometry(obj, self.n_points, self.seed, self.sdf_levels, self.cache_dir)
         return self._geo[name]
 
     def _on(self, name: str, device, dtype):

@@ -37,10 +37,18 @@ term               definition                                             Coarse
                    decoder drifts 2-3 rad out of range)
 ``pose_prior``     ``mean_b 0.5 (p - mu)^T P (p - mu)`` (HandModel.pose_prior,  0.001      0.001
                    a weak Gaussian around the relaxed pose)
-``penetration``    ``mean_b sum_v relu(-d_h - 1 mm)`` (metres): hand           5          5
+``penetration``    ``mean_b sum_v relu(-d_h - 1 mm)`` (metres): hand           0 (off)    0 (off)
                    vertices deeper than a 1 mm skin allowance; GrabNet's
                    ``dist_h`` compares ``|d_h|`` with ``|d_h^gt|`` and so
-                   does not see a vertex pushed *through* the surface
+                   does not see a vertex pushed *through* the surface.
+                   Available, OFF by default: measured at weight 5, on
+                   CoarseNet (whose decoder starts with the hand inside the
+                   object) it dominates the early steps and leaves a 1.5x
+                   larger vertex error after 60 steps (mesh_rec 2.43 vs
+                   1.61); on RefineNet trained with S.9.1's noise it
+                   teaches the net to pull the hand off the object (no
+                   contact at all on the held-out mug). GrabNet's own
+                   penetration weighting (1.5 inside ``dist_o``) stays.
 ``kl`` free bits   ``sum_d max(KL_d, free_bits)`` with KL annealed from 0      0.25 nat   --
                    over the first epochs (:class:`grabdata.train.grabnet.TrainConfig`)
                    against posterior collapse (Kingma et al. 2016)
@@ -123,7 +131,7 @@ class LossWeights:
 GRABNET_COARSE_WEIGHTS = LossWeights()
 #: GrabNet's own RefineNet weights (``loss_rnet``: no KL, no object-to-hand term).
 GRABNET_REFINE_WEIGHTS = LossWeights(mesh_rec=20.0, edge=10.0, dist_h=35.0, dist_o=0.0)
-_ADDITIONS = {"penetration": 5.0, "joint_limit": 10.0, "pose_prior": 0.001, "h2o_near_only": True}
+_ADDITIONS = {"joint_limit": 10.0, "pose_prior": 0.001, "h2o_near_only": True}
 #: CoarseNet's default weights: GrabNet's plus the additions of the module docstring.
 COARSE_WEIGHTS = LossWeights(**{**asdict(GRABNET_COARSE_WEIGHTS), **_ADDITIONS, "kl_free_bits": 0.25})
 #: RefineNet's default weights: GrabNet's plus the additions.

@@ -208,8 +208,8 @@ class CoarseNetConfig:
     rotations + translation, S.9.3's wording) or ``"global"`` (root rotation +
     translation, the published code); see the module docstring. init_pose:
     the decoder's starting finger pose, ``"relaxed"`` (default) or ``"flat"``
-    (:func:`init_pose6d`; checkpoints without the field load as ``"flat"``,
-    which only changes the initialisation, not the loaded weights).
+    (:func:`init_pose6d`; it only sets the initial output bias, so older
+    checkpoints without the field load unchanged).
     """
 
     n_bps: int = 4096

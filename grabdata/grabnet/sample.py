@@ -17,9 +17,13 @@ own seeded random rotation. The grasps are then mapped back into the
 object's centred frame, so every hand in the outputs sits around the one
 object mesh that is written beside them.
 
-Validity: the refined finger angles are clamped to the open hand's joint
-limits (:class:`~grabdata.models.hand.HandModel` ``limit_lower`` /
-``limit_upper``); ``clamped_rad`` in the report says by how much.
+Validity: both nets are trained with a joint-limit term on their decoded
+finger angles (:mod:`grabdata.grabnet.losses`), so sampled hands come out
+inside the open hand's joint limits (:class:`~grabdata.models.hand.HandModel`
+``limit_lower`` / ``limit_upper``); the refined angles are still clamped to
+them as a guard, and ``clamped_rad`` in the report says by how much (the
+joint-limit excess of the raw output; ~0 for a model trained with the term,
+1.5-2.6 rad without it).
 """
 
 from __future__ import annotations
@@ -50,6 +54,7 @@ __all__ = [
     "grasp_metrics",
     "load_grabnet",
     "prepare_mesh",
+    "render_grasps_png",
 ]
 
 #: A hand vertex this close to the object surface (metres), or inside it, touches it
@@ -233,7 +238,7 @@ def _mesh_bytes(vertices: np.ndarray, faces: np.ndarray, fmt: str, colors: np.nd
 
 def grasp_mesh(mesh_path: str | Path, model_dir: str | Path, out_dir: str | Path, *, n: int = 10, seed: int = 0,
                rotate: bool = True, scale: float = 1.0, fmt: str = "ply", device: str = "cpu",
-               recording: bool = True, sdf_levels: tuple | None = None) -> dict[str, Any]:
+               recording: bool = True, sdf_levels: tuple | None = None, png: bool = True) -> dict[str, Any]:
     """Generate ``n`` grasps of the mesh at ``mesh_path`` with the nets in ``model_dir``; write them to ``out_dir``.
 
     Writes ``object.<fmt>`` (the prepared object, centred, metres),
@@ -242,8 +247,14 @@ def grasp_mesh(mesh_path: str | Path, model_dir: str | Path, out_dir: str | Path
     frame) and ``grasps.json`` (per-grasp contact and penetration, the wrist
     position in the object's centred frame, the preparation's centroid and
     scale). Returns that JSON as a dict.
+    rotate: True (a uniform random rotation per grasp, GrabNet's default),
+    ``"yaw"`` (about the vertical only: the object stands as on a table, as
+    the yaw-rotated training sets of ``tools/grabnet_synth_root.py`` show
+    it) or False (the file's orientation).
     sdf_levels: the object's SDF grid levels (default: 1 mm at the surface;
     see :class:`~grabdata.grabnet.geometry.ObjectGeometry`).
+    png: also write ``grasps.png``, the first grasps (up to 4) from two
+    viewpoints (matplotlib, Agg; fingers in contact drawn green).
     """
     from grabdata.io.atomic import atomic_write_bytes
     from grabdata.splits.bps import FieldBPS
@@ -257,7 +268,11 @@ def grasp_mesh(mesh_path: str | Path, model_dir: str | Path, out_dir: str | Path
     hand = HandModel("right").to(device)
     bank = GeometryBank(objects={obj.name: obj}, sdf_levels=sdf_levels)
     rng = np.random.default_rng(int(seed))
-    if rotate:
+    if rotate == "yaw":
+        from grabdata.grabnet.data import yaw_rotations
+
+        Rn = yaw_rotations(int(n), rng)
+    elif rotate:
         from grabdata.grabnet.data import random_rotations
 
         Rn = random_rotations(int(n), rng)
@@ -287,8 +302,12 @@ def grasp_mesh(mesh_path: str | Path, model_dir: str | Path, out_dir: str | Path
     if recording:
         _write_recording(out / "grasps.rrd", obj, verts, coarse, faces, hand, metrics)
         files.append("grasps.rrd")
+    if png:
+        atomic_write_bytes(out / "grasps.png", render_grasps_png(obj.vertices, obj.faces, verts[:4], faces,
+                                                                 finger_of_vertex(hand), metrics[:4]))
+        files.append("grasps.png")
     report = {
-        "mesh": str(mesh_path), "object": obj.name, "n": int(n), "seed": int(seed), "rotate": bool(rotate),
+        "mesh": str(mesh_path), "object": obj.name, "n": int(n), "seed": int(seed), "rotate": rotate if isinstance(rotate, str) else bool(rotate),
         "prepared": info, "model": str(model_dir), "files": files,
         "grasps": [{**m, "clamped_rad": float(c), "wrist_m": t}
                    for m, c, t in zip(metrics, g["clamped_rad"].tolist(), (g["transl"] @ R).tolist())],
@@ -301,6 +320,54 @@ def grasp_mesh(mesh_path: str | Path, model_dir: str | Path, out_dir: str | Path
     }
     atomic_write_bytes(out / "grasps.json", (json.dumps(report, indent=2) + "\n").encode())
     return report
+
+
+def render_grasps_png(obj_vertices: np.ndarray, obj_faces: np.ndarray, hands: np.ndarray, hand_faces: np.ndarray,
+                      finger_ids: np.ndarray | None = None, metrics: Sequence[Mapping] | None = None,
+                      views: Sequence[tuple[float, float]] = ((20.0, -60.0), (20.0, 30.0))) -> bytes:
+    """PNG bytes: each hand of (K, V, 3) around the object (metres, one frame), one row per hand, one column per view.
+
+    finger_ids / metrics: colour the fingers in contact (``metrics[k]["fingers"]``) green.
+    views: (elevation, azimuth) degrees of matplotlib's 3-D axes.
+    """
+    import io
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib import pyplot as plt
+
+    K = len(hands)
+    fig = plt.figure(figsize=(3.2 * len(views), 3.0 * K))
+    c = obj_vertices.mean(0)
+    for k in range(K):
+        h = hands[k]
+        span = np.concatenate([obj_vertices, h]) - c
+        lim = float(np.abs(span).max()) * 0.8
+        face_col = np.tile(np.array([0.88, 0.67, 0.41, 1.0]), (len(hand_faces), 1))
+        if finger_ids is not None and metrics is not None:
+            from grabdata.grabnet.sample import FINGERS as _F
+
+            touch = np.isin(finger_ids[hand_faces[:, 0]], [i for i, f in enumerate(_F) if f in metrics[k]["fingers"]])
+            face_col[touch] = (0.0, 0.62, 0.45, 1.0)
+        for j, (elev, azim) in enumerate(views):
+            ax = fig.add_subplot(K, len(views), k * len(views) + j + 1, projection="3d")
+            ax.plot_trisurf(*(obj_vertices - c).T, triangles=obj_faces, color=(0.34, 0.6, 0.85, 0.35), linewidth=0)
+            tri = ax.plot_trisurf(*(h - c).T, triangles=hand_faces, linewidth=0, shade=True)
+            tri.set_facecolor(face_col)
+            ax.set(xlim=(-lim, lim), ylim=(-lim, lim), zlim=(-lim, lim))
+            ax.set_box_aspect((1, 1, 1))
+            ax.view_init(elev=elev, azim=azim)
+            ax.set_axis_off()
+            if j == 0 and metrics is not None:
+                m = metrics[k]
+                ax.set_title(f"grasp {k}: {', '.join(m['fingers']) or 'no contact'}\n"
+                             f"pen. {m['penetration_mm']:.1f} mm", fontsize=8)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=90, metadata={"Software": None})
+    plt.close(fig)
+    return buf.getvalue()
 
 
 def _write_recording(path: Path, obj, verts: np.ndarray, coarse: np.ndarray, faces: np.ndarray, hand: HandModel,

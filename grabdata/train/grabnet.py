@@ -20,7 +20,11 @@ torch default of 10 never fires before its 8-epoch early stop),
 early stopping after 8 epochs without a better validation loss; the two
 nets are trained separately (CoarseNet on the ground truth, RefineNet on
 the ground truth perturbed with S.9.1's noise). The best validation epoch is
-kept. Losses: :mod:`grabdata.grabnet.losses` (GrabNet's terms and weights).
+kept. Losses: :mod:`grabdata.grabnet.losses` (GrabNet's terms and weights,
+plus grabdata's joint-limit, pose-prior and penetration terms, near-contact
+``dist_h`` weights and KL free bits; ``GRABNET_COARSE_WEIGHTS`` /
+``GRABNET_REFINE_WEIGHTS`` are GrabNet's alone). CoarseNet's KL weight is
+annealed over ``kl_anneal_epochs``; its decoder starts from the relaxed hand.
 
 Outputs in ``out`` per net (``coarsenet`` / ``refinenet``):
 
@@ -84,6 +88,8 @@ __all__ = [
     "CHECKPOINT_FORMAT",
     "DEFAULT_BPS",
     "NETS",
+    "SDF_2MM",
+    "SMALL_REFINE_NOISE",
     "Batch",
     "TrainConfig",
     "TrainResult",
@@ -102,6 +108,11 @@ __all__ = [
 CHECKPOINT_FORMAT = "grabdata.grabnet.checkpoint/1"
 #: The BPS basis the nets expect when the data does not say (grabdata.splits.bps.make_basis defaults).
 DEFAULT_BPS = {"n": 4096, "radius": 0.15, "seed": 0, "sampling": "grabnet"}
+#: 2 mm SDF grids at the surface (:class:`TrainConfig` ``sdf_levels``).
+SDF_2MM = ((0.004, math.inf), (0.002, 0.006))
+#: RefineNet input noise closer to CoarseNet's errors: (hand_pose, global_orient, transl) variances,
+#: i.e. 0.22 rad per finger angle, S.9.1's 0.063 rad root, 2 cm translation (a departure from S.9.1).
+SMALL_REFINE_NOISE = (0.05, 0.004, 0.0004)
 #: Net names, as used in file names.
 NETS = ("coarsenet", "refinenet")
 
@@ -123,6 +134,12 @@ class TrainConfig:
     progress: show a rich progress bar with the running losses.
     kl_anneal_epochs: CoarseNet's KL weight rises linearly from 1/N to 1 over the first N epochs
         (not in GrabNet; with free bits it keeps the latent in use, see :mod:`grabdata.grabnet.losses`); 0 = off.
+    sdf_levels: the training objects' SDF grid levels ((spacing, band), ... metres; None: 1 mm at the
+        surface, :data:`grabdata.objects.sdf.DEFAULT_LEVELS`). :data:`SDF_2MM` builds ~4x faster (40 objects:
+        minutes less per run) at ~0.2 mm interpolation error; evaluation keeps 1 mm.
+    refine_noise: RefineNet's input noise variances ``(hand_pose rad^2, global_orient rad^2, transl m^2)``
+        for :func:`train_grabnet` (None: S.9.1's 0.2 / 0.004 / 0.05). S.9.1's translation variance is a
+        22 cm standard deviation, far from CoarseNet's errors; :data:`SMALL_REFINE_NOISE` is closer to them.
     """
 
     epochs: int = 100
@@ -139,6 +156,8 @@ class TrainConfig:
     max_batches: int | None = None
     progress: bool = True
     kl_anneal_epochs: int = 4
+    sdf_levels: tuple | None = None
+    refine_noise: tuple | None = None
 
     def __post_init__(self) -> None:
         if int(self.epochs) < 1 or int(self.batch_size) < 2:
@@ -575,12 +594,22 @@ def train_grabnet(root: str | Path, out: str | Path, config: TrainConfig = Train
         raise InputError(f"unknown net(s) {unknown}; choose from {NETS}")
     bps = split_bps(root)
     results = {}
-    bank = GeometryBank(n_points=config.n_object_points)
+    bank = GeometryBank(n_points=config.n_object_points,
+                        sdf_levels=tuple(tuple(x) for x in config.sdf_levels) if config.sdf_levels else None)
+    nv = None
+    if config.refine_noise is not None:
+        from grabdata.splits.noise import NoiseVariances
+
+        try:
+            nv = NoiseVariances(*[float(x) for x in config.refine_noise])
+        except (TypeError, ValueError) as exc:
+            raise InputError(f"refine_noise must be three variances (hand_pose, global_orient, transl): {exc}") from None
     for name in nets:
         noise = name == "refinenet"
-        train = GrabNetDataset(root, "train", noise=noise, seed=config.seed)
+        kw = {"noise_variances": nv} if noise and nv is not None else {}
+        train = GrabNetDataset(root, "train", noise=noise, seed=config.seed, **kw)
         try:
-            val = GrabNetDataset(root, "val", noise=noise, seed=config.seed + 1)
+            val = GrabNetDataset(root, "val", noise=noise, seed=config.seed + 1, **kw)
         except InputError:
             val = None
         fn = train_coarsenet if name == "coarsenet" else train_refinenet
