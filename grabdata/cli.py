@@ -412,18 +412,36 @@ def train_grabnet_cmd(
     lr: Annotated[float, typer.Option(help="Adam learning rate (S.9.3: 5e-4).")] = 5e-4,
     seed: Annotated[int, typer.Option(help="Seed of weights, batch order, latents, dropout and noise.")] = 0,
     threads: Annotated[int, typer.Option(help="torch threads on the CPU (results are reproducible for a fixed count).")] = 1,
+    sdf_mm: Annotated[int, typer.Option("--sdf-mm", help="Finest SDF grid of the training objects, mm: 1 (default) or 2 (~4x faster to build).")] = 1,
+    refine_noise: Annotated[str, typer.Option("--refine-noise", help="RefineNet input noise: 'paper' (S.9.1: 0.2,0.004,0.05), 'small' (0.05,0.004,0.0004) or three variances.")] = "paper",
 ) -> None:
     """Train GrabNet (CoarseNet cVAE + RefineNet) on ROOT's train split, validating on val.
 
     Examples: `grabdata train grabnet data --epochs 20 --out runs/grabnet`, `... --device cuda --batch-size 256`.
     """
-    from grabdata.train.grabnet import NETS, TrainConfig, train_grabnet
+    from grabdata.train.grabnet import NETS, SDF_2MM, TrainConfig, train_grabnet
 
     if not root.is_dir():
         raise _fail(InputError(f"{root}: no such folder"))
+    if sdf_mm not in (1, 2):
+        raise _fail(InputError(f"--sdf-mm must be 1 or 2, got {sdf_mm}"))
     nets = NETS if net == "both" else (net,)
+    from grabdata.train.grabnet import SMALL_REFINE_NOISE
+
+    if refine_noise == "paper":
+        rn = None
+    elif refine_noise == "small":
+        rn = SMALL_REFINE_NOISE
+    else:
+        try:
+            rn = tuple(float(x) for x in refine_noise.split(","))
+        except ValueError:
+            rn = ()
+        if len(rn) != 3:
+            raise _fail(InputError(f"--refine-noise must be paper, small or three comma-separated variances, got {refine_noise!r}"))
     try:
-        cfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, seed=seed, device=device, threads=threads)
+        cfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, seed=seed, device=device, threads=threads,
+                          sdf_levels=SDF_2MM if sdf_mm == 2 else None, refine_noise=rn)
         results = train_grabnet(root, out_dir, cfg, nets=nets, console=console)
     except GrabdataError as exc:
         raise _fail(exc) from None
@@ -483,6 +501,8 @@ def grasp(
     rotate: Annotated[bool, typer.Option("--rotate/--no-rotate", help="A random object rotation per grasp (GrabNet's default).")] = True,
     fmt: Annotated[str, typer.Option("--format", help="Hand mesh format: ply or obj.")] = "ply",
     device: Annotated[str, typer.Option(help="cpu or cuda.")] = "cpu",
+    png: Annotated[bool, typer.Option("--png/--no-png", help="Also draw the first 4 grasps to grasps.png (matplotlib).")] = True,
+    upright: Annotated[bool, typer.Option("--upright", help="Rotate about the vertical only (models trained on upright, yaw-rotated objects).")] = False,
 ) -> None:
     """Generate grasps for any mesh with a trained GrabNet; write hand meshes and a rerun recording.
 
@@ -491,7 +511,8 @@ def grasp(
     from grabdata.grabnet.sample import grasp_mesh
 
     try:
-        report = grasp_mesh(mesh, model, out_dir, n=n, seed=seed, rotate=rotate, scale=scale, fmt=fmt, device=device)
+        report = grasp_mesh(mesh, model, out_dir, n=n, seed=seed, rotate="yaw" if upright else rotate, scale=scale,
+                            fmt=fmt, device=device, png=png)
     except GrabdataError as exc:
         raise _fail(exc) from None
     table = Table("grasp", "fingers touching", "thumb+finger", "penetration mm", "volume cm³")

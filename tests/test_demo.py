@@ -10,17 +10,21 @@ from grabdata.cli import app
 from grabdata.store import Store
 
 
-def test_demo_runs_capture_ingest_fit_validate_and_recordings(tmp_path, monkeypatch):
+def test_demo_runs_the_whole_pipeline(tmp_path, monkeypatch):
     monkeypatch.setattr(demo, "SESSION", dict(subjects=1, objects=("mug",), intents=("lift", "use"), seconds=1.5))
+    monkeypatch.setattr(demo, "ROLLOUT", dict(demo.ROLLOUT, episodes=1, env_kwargs={"episode_steps": 30}))
     r = CliRunner().invoke(app, ["demo", "--out", str(tmp_path / "d"), "--workers", "1"])
     assert r.exit_code == 0, r.output
-    summary = json.loads(r.output[r.output.index("{"):])
+    summary, _ = json.JSONDecoder().raw_decode(r.output[r.output.index("\n{") + 1:])  # the summary JSON, after the progress lines
     assert summary["sequences"] == 2 and summary["c3d_files"] == 2
-    assert [s["stage"] for s in summary["stages"]] == ["ingest", "fit_objects", "fit_hands"]
+    assert [s["stage"] for s in summary["stages"]] == ["ingest", "fit_objects", "fit_hands", "poses_mcap", "contact", "affordance", "split"]
     assert summary["fit_vs_truth_mm"]["stage_ii"]["mean"] < 15  # a real fit, not noise
     assert all(s["failed"] == {} for s in summary["stages"])
     assert Store(summary["root"]).validate() == [] and Store(summary["truth"]).validate() == []
     assert len(summary["recordings"]) == 2
+    assert summary["contact"]["penetration_use"]["rows"] > 0 and any(Path(summary["contact"]["plots"]).glob("*.png"))
+    assert set(summary["grabnet"]["splits"]) <= {"train", "val", "test"} and summary["grabnet"]["splits"].get("train", 0) == 0  # the mug is a test object
+    assert summary["robot"]["episodes"] == 1 and any(Path(summary["robot"]["recordings"]).glob("*.rrd"))
     for rrd in summary["recordings"]:
         assert Path(rrd).stat().st_size > 10_000
 

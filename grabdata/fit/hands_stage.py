@@ -26,7 +26,7 @@ Parameters (the ``[fit_hands]`` table of a pipeline config):
 
 * ``betas_root``: a root whose ``body_pose`` holds each subject's betas (default: none);
 * ``estimate_shape``: without ``betas_root``, estimate the shape from the markers (default true) or use the mean shape (false);
-* ``stage_i_rounds``: stage I's LM rounds, each followed by re-projection onto the mesh (default 2);
+* ``stage_i_rounds``: stage I's LM rounds, each followed by re-projection onto the mesh (default 1: a second one helped on some synthetic sessions and hurt on others, e.g. the demo's 3.48 -> 3.89 mm);
 * ``seed``: stage I's frame picker and 1-ring start (default 0);
 * ``init``: ``"ring"`` (default, S.8's evaluation start) or ``"nominal"``;
 * ``stage_i_frames``: frames of stage I (default 12, MoSh's);
@@ -257,7 +257,7 @@ def _run(unit: WorkUnit, staging: Path, params: Mapping[str, Any]) -> tuple[list
             notes.append(f"{model}: fewer than 3 of its markers in {unit.key}; no fit")
             continue
         estimate = not params.get("betas_root") and bool(params.get("estimate_shape", True))
-        rounds = int(params.get("stage_i_rounds", 2))
+        rounds = int(params.get("stage_i_rounds", 1))
         shaped = mosh.ShapedHand(_hand(side), betas)
         init_kind = params.get("init", "ring")
         key = (str(root), subject, side, unit.inputs["subject_markers"], seed, n_frames, init_kind, betas.tobytes(), estimate, rounds)

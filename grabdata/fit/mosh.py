@@ -613,7 +613,7 @@ class PlacementFit:
 
 
 def fit_placement(shaped: ShapedHand, points, init: Placement, *, names=None, n_frames: int = 12, seed: int = 0,
-                  rounds: int = 2, iterations: int = 40, prior_weight: float = PRIOR_WEIGHT,
+                  rounds: int = 1, iterations: int = 40, prior_weight: float = PRIOR_WEIGHT,
                   placement_sigma: float = PLACEMENT_SIGMA) -> PlacementFit:
     """Stage I: the latent marker placement of one hand, jointly with the poses of ``n_frames`` frames.
 
