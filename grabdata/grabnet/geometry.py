@@ -75,22 +75,17 @@ def sample_surface_normals(vertices: np.ndarray, faces: np.ndarray, n: int, seed
     vertices: (V, 3) float64 metres; faces: (F, 3) int, counter-clockwise from outside.
     Returns points (n, 3) float64 metres and unit outward normals (n, 3) float64.
     """
+    from grabdata.splits.bps import sample_surface
+
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
-    tri = v[f]
+    try:
+        pts, k = sample_surface(v, f, n, seed=seed, return_faces=True)
+    except ValueError as exc:
+        raise InputError(f"the object mesh cannot be sampled: {exc}") from None
+    tri = v[f[k]]
     cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    area = 0.5 * np.linalg.norm(cross, axis=1)
-    if not area.sum() > 0:
-        raise InputError("the object mesh has zero surface area; check its faces and units (metres)")
-    rng = np.random.default_rng(seed)
-    cdf = np.cumsum(area)
-    k = np.minimum(np.searchsorted(cdf, rng.random(n) * cdf[-1], side="right"), len(f) - 1)
-    u = rng.random((n, 2))
-    flip = u.sum(1) > 1
-    u[flip] = 1 - u[flip]
-    t = tri[k]
-    pts = t[:, 0] + u[:, :1] * (t[:, 1] - t[:, 0]) + u[:, 1:] * (t[:, 2] - t[:, 0])
-    nrm = cross[k] / np.maximum(np.linalg.norm(cross[k], axis=1, keepdims=True), 1e-300)
+    nrm = cross / np.maximum(np.linalg.norm(cross, axis=1, keepdims=True), 1e-300)
     return pts, nrm
 
 

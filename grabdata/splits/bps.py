@@ -227,12 +227,14 @@ def encode(clouds, basis, deltas: bool = False, method: str = "kdtree", workers:
 
 
 # ---------------------------------------------------------------- objects
-def sample_surface(vertices: np.ndarray, faces: np.ndarray, n: int = N_SURFACE_POINTS, seed: int = 0) -> np.ndarray:
+def sample_surface(vertices: np.ndarray, faces: np.ndarray, n: int = N_SURFACE_POINTS, seed: int = 0,
+                   return_faces: bool = False):
     """``n`` points on a triangle mesh, area-weighted, seeded.
 
     vertices: (V, 3) float64 metres; faces: (F, 3) int indices.
     Returns (n, 3) float64 metres: faces drawn with probability proportional
-    to their area, then a uniform point in each (reflected barycentrics).
+    to their area, then a uniform point in each (reflected barycentrics);
+    with ``return_faces`` also the (n,) int64 face of each point.
     """
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
@@ -249,7 +251,8 @@ def sample_surface(vertices: np.ndarray, faces: np.ndarray, n: int = N_SURFACE_P
     flip = u.sum(1) > 1
     u[flip] = 1 - u[flip]
     t = tri[k]
-    return t[:, 0] + u[:, :1] * (t[:, 1] - t[:, 0]) + u[:, 1:] * (t[:, 2] - t[:, 0])
+    points = t[:, 0] + u[:, :1] * (t[:, 1] - t[:, 0]) + u[:, 1:] * (t[:, 2] - t[:, 0])
+    return (points, k) if return_faces else points
 
 
 def object_points(name: str, n: int = N_SURFACE_POINTS, seed: int = 0) -> np.ndarray:
