@@ -104,11 +104,6 @@ def body_markers(shaped: ShapedBody, placement: mosh.Placement, x: torch.Tensor)
     return mosh._face_point(tri, torch.as_tensor(placement.barycentric), torch.as_tensor(placement.offset, dtype=torch.float64))
 
 
-def _markers_and_jacobian(shaped: ShapedBody, placement: mosh.Placement, x: torch.Tensor):
-    """(m (B, M, 3), dm/dx (B, M, 3, 69), posed face corners (B, M, 3, 3)), analytic."""
-    return mosh.markers_with_jacobian(shaped, placement, x)
-
-
 class _BodyFrames:
     """Gauss-Newton system of B independent body frames (state: observations, mask, weights, optional tracking target)."""
 
@@ -134,7 +129,7 @@ class _BodyFrames:
 
     def system(self, x: torch.Tensor):
         B = len(x)
-        m, dm, _ = _markers_and_jacobian(self.shaped, self.placement, x)
+        m, dm, _ = mosh.markers_with_jacobian(self.shaped, self.placement, x)
         r = ((m - self.obs) * self.w).reshape(B, -1)
         J = (dm * self.w[..., None]).reshape(B, -1, NXB)
         H = J.transpose(1, 2) @ J
@@ -259,7 +254,7 @@ def fit_body_placement(shaped: ShapedBody, points, init: mosh.Placement, *, n_fr
             def system(zb):
                 xp, bary = split(zb[0])
                 pl, keep = terms(xp, bary)
-                m, dm, tri = _markers_and_jacobian(shaped, pl, xp)
+                m, dm, tri = mosh.markers_with_jacobian(shaped, pl, xp)
                 r = ((m - obs) * w).reshape(-1)
                 Jx = dm * w[..., None]  # (K, M, 3, 69)
                 duv = torch.stack([tri[:, :, 1] - tri[:, :, 0], tri[:, :, 2] - tri[:, :, 0]], -1) * w[..., None]  # (K, M, 3, 2)
