@@ -212,7 +212,7 @@ def fit(
     address: AddressOpt = None,
     workers: WorkersOpt = None,
 ) -> None:
-    """Fit every sequence of ROOT: objects' rigid poses (object_pose), hands by MoSh-style stage I + II (body_pose, marker_placement)."""
+    """Fit every sequence of ROOT: objects' and the table's rigid poses (object_pose); hands and, with body markers, the body by MoSh-style stage I + II (body_pose, marker_placement); poses as MCAP frame transforms."""
     if not root.is_dir():
         raise _fail(InputError(f"{root}: no such folder; ingest C3D files into it first (grabdata ingest FILES --root {root})"))
     hands = {"seed": seed, "init": init, **({"betas_root": str(betas_root)} if betas_root else {})}
