@@ -151,24 +151,8 @@ def _edge_mates(key: bytes, faces_bytes: bytes, F: int) -> np.ndarray:
 
 
 def _hand_index(vertices: np.ndarray, faces: np.ndarray, mates: np.ndarray) -> "_sdf._MeshIndex":
-    """The closest-point index of one posed hand (built per frame; no cache)."""
-    tri = vertices[faces]  # (F, 3, 3)
-    cen = tri.mean(1)
-    face_radius = np.linalg.norm(tri - cen[:, None], axis=-1).max(1)
-    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    ln = np.linalg.norm(n, axis=1, keepdims=True)
-    fn = np.divide(n, ln, out=np.zeros_like(n), where=ln > 0)
-    vn = np.zeros_like(vertices)
-    for k in range(3):
-        e1 = tri[:, (k + 1) % 3] - tri[:, k]
-        e2 = tri[:, (k + 2) % 3] - tri[:, k]
-        cos = (e1 * e2).sum(1) / np.maximum(np.linalg.norm(e1, axis=1) * np.linalg.norm(e2, axis=1), 1e-300)
-        w = fn * np.arccos(np.clip(cos, -1, 1))[:, None]
-        for c in range(3):
-            vn[:, c] += np.bincount(faces[:, k], weights=w[:, c], minlength=len(vertices))
-    en = fn[:, None, :] + fn[mates]  # (F, 3, 3): edge pseudo-normal = sum of the two faces' normals
-    return _sdf._MeshIndex(vertices, faces, cKDTree(cen), cKDTree(vertices), float(face_radius.max()),
-                           face_radius, fn, vn, en)
+    """The closest-point index of one posed hand (built per frame; no cache; adjacency from :func:`_edge_mates`)."""
+    return _sdf._build_index(vertices, faces, mates)
 
 
 @functools.lru_cache(maxsize=16)

@@ -247,7 +247,10 @@ class _MeshIndex:
     edge_normals: np.ndarray  # (F, 3, 3) pseudo-normal of edge ab, bc, ca of each face
 
 
-def _build_index(v: np.ndarray, f: np.ndarray) -> _MeshIndex:
+def _build_index(v: np.ndarray, f: np.ndarray, mates: np.ndarray | None = None) -> _MeshIndex:
+    """The index of mesh (v, f). mates: optional (F, 3) int64, the face across edge ab, bc, ca of
+    each face, for a closed mesh whose adjacency is known (a posed hand, rebuilt every frame):
+    it skips finding the edges again."""
     tri = v[f]
     cen = tri.mean(1)
     face_radius = np.linalg.norm(tri - cen[:, None], axis=-1).max(1)
@@ -255,20 +258,29 @@ def _build_index(v: np.ndarray, f: np.ndarray) -> _MeshIndex:
     n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     ln = np.linalg.norm(n, axis=1, keepdims=True)
     fn = np.divide(n, ln, out=np.zeros_like(n), where=ln > 0)
-    # angle-weighted vertex pseudo-normals
+    # angle-weighted vertex pseudo-normals; the per-frame hand path sums with bincount (faster
+    # than np.add.at, same values to ~1e-15; each path keeps its own bytes)
     vn = np.zeros_like(v)
     for k in range(3):
         e1 = tri[:, (k + 1) % 3] - tri[:, k]
         e2 = tri[:, (k + 2) % 3] - tri[:, k]
         cos = (e1 * e2).sum(1) / np.maximum(np.linalg.norm(e1, axis=1) * np.linalg.norm(e2, axis=1), 1e-300)
-        np.add.at(vn, f[:, k], fn * np.arccos(np.clip(cos, -1, 1))[:, None])
+        w = fn * np.arccos(np.clip(cos, -1, 1))[:, None]
+        if mates is None:
+            np.add.at(vn, f[:, k], w)
+        else:
+            for c in range(3):
+                vn[:, c] += np.bincount(f[:, k], weights=w[:, c], minlength=len(v))
     # edge pseudo-normals: the sum of the two incident face normals
-    e = np.stack([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]], axis=1).reshape(-1, 2)
-    key = np.sort(e, axis=1)
-    _, inv = np.unique(key, axis=0, return_inverse=True)
-    acc = np.zeros((inv.max() + 1, 3))
-    np.add.at(acc, inv, np.repeat(fn, 3, axis=0))
-    en = acc[inv].reshape(-1, 3, 3)
+    if mates is not None:
+        en = fn[:, None, :] + fn[mates]
+    else:
+        e = np.stack([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]], axis=1).reshape(-1, 2)
+        key = np.sort(e, axis=1)
+        _, inv = np.unique(key, axis=0, return_inverse=True)
+        acc = np.zeros((inv.max() + 1, 3))
+        np.add.at(acc, inv, np.repeat(fn, 3, axis=0))
+        en = acc[inv].reshape(-1, 3, 3)
     return _MeshIndex(v, f, cKDTree(cen), cKDTree(v), radius, face_radius, fn, vn, en)
 
 
