@@ -38,7 +38,7 @@ import blake3
 
 from grabdata import __version__
 from grabdata.errors import StoreError
-from grabdata.io.atomic import atomic_write_bytes
+from grabdata.io.atomic import atomic_write_bytes, fsync_paths
 
 __all__ = ["Artifact", "Store", "hash_file", "hash_config", "HASH_ALGORITHM"]
 
@@ -198,6 +198,19 @@ class Store:
         folder.mkdir(parents=True)
         return folder
 
+    def staging_area(self, stage: str) -> Path:
+        """One staging folder shared by all work units of a stage run (contents mirror the root's layout).
+
+        Units of a stage write disjoint paths (each output belongs to one unit),
+        so they can share the folder: the partition folders are then made once
+        per run, not once per unit, and removing hundreds of just-emptied
+        folders (which cost as much as a small file's whole ingest here) is
+        avoided. Clear it with :meth:`clear_staging` when the run ends.
+        """
+        folder = self.root / STAGING / f"stage-{stage}"
+        folder.mkdir(parents=True, exist_ok=True)
+        return folder
+
     def clear_staging(self) -> None:
         """Remove what crashed writers left behind (call under the lock)."""
         shutil.rmtree(self.root / STAGING, ignore_errors=True)
@@ -211,11 +224,18 @@ class Store:
         """
         self.commit_many([(staged, list(artifacts), replace_unit)])
 
-    def commit_many(self, batch: Iterable[tuple[Path, list[Artifact], tuple[str, str] | None]]) -> None:
-        """Commit several units' staged artifacts with one manifest rewrite (see :meth:`commit`)."""
+    def commit_many(self, batch: Iterable[tuple[Path, list[Artifact], tuple[str, str] | None]], *, cleanup: bool = True) -> None:
+        """Commit several units' staged artifacts with one manifest rewrite (see :meth:`commit`).
+
+        ``cleanup=False`` leaves the emptied staging folders for the caller to
+        remove all at once (the runner clears the whole staging area at the end
+        of a stage: removing a few hundred small folders between fsyncs was a
+        third of a small-file ingest).
+        """
         current = self.artifacts()
         stale: list[str] = []
         done: list[Path] = []
+        moved: list[Path] = []
         for staged, artifacts, replace_unit in batch:
             new = {_safe_relpath(a.path, self.root): a for a in artifacts}
             for rel in new:
@@ -231,14 +251,20 @@ class Store:
                 dest = self.root / rel
                 dest.parent.mkdir(parents=True, exist_ok=True)
                 os.replace(staged / rel, dest)
+                moved.append(dest)
+                moved.extend(dest.parents[: len(dest.parents) - len(self.root.parents)])  # new folders' entries too
             current.update(new)
             done.append(staged)
+        # Staged files were written without fsync (run_unit defers them): their
+        # bytes and the renames into the root become durable together, before
+        # the manifest names them.
+        fsync_paths(moved)
         self._write_manifest(current)
         for rel in stale:
             if rel not in current:
                 with contextlib.suppress(FileNotFoundError):
                     (self.root / rel).unlink()
-        for staged in done:
+        for staged in done if cleanup else ():
             shutil.rmtree(staged, ignore_errors=True)
 
     def _write_manifest(self, artifacts: dict[str, Artifact]) -> None:

@@ -138,3 +138,40 @@ def test_two_processes_writing_one_root_never_corrupt_it(tmp_path):
     store = Store(tmp_path)
     assert len(store.artifacts()) == 30
     assert store.validate() == []
+
+
+def _record_fsyncs(monkeypatch):
+    """The paths that os.fsync is called on (Linux: the fd's /proc link)."""
+    seen: list[str] = []
+    real = os.fsync
+
+    def spy(fd):
+        seen.append(os.path.realpath(f"/proc/self/fd/{fd}"))
+        return real(fd)
+
+    monkeypatch.setattr(os, "fsync", spy)
+    return seen
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self/fd"), reason="needs /proc to name fsynced files")
+def test_staged_writes_defer_their_fsyncs_to_the_commit(tmp_path, monkeypatch):
+    """Inside deferred_sync a staged write skips fsync; the commit then fsyncs the file, its new folders and the manifest."""
+    from grabdata.io.atomic import atomic_write_bytes, deferred_sync
+
+    store = Store(tmp_path / "root")
+    seen = _record_fsyncs(monkeypatch)
+    with store.lock():
+        area = store.staging_area("test")
+        with deferred_sync(area):
+            atomic_write_bytes(area / "blobs/x=1/a.bin", b"hello")
+            atomic_write_bytes(tmp_path / "outside.bin", b"durable now")
+        assert not any("a.bin" in p for p in seen), seen  # deferred
+        assert any("outside.bin" in p for p in seen)  # not below the staged folder: synced at once
+        seen.clear()
+        art = Artifact(path="blobs/x=1/a.bin", table="blob", schema="blob/1", hash=hash_file(area / "blobs/x=1/a.bin"), size=5, stage="test", unit="u")
+        store.commit_many([(area, [art], None)], cleanup=False)
+    root = os.path.realpath(tmp_path / "root")
+    for p in ("blobs/x=1/a.bin", "blobs/x=1", "blobs", ""):
+        assert os.path.join(root, p).rstrip("/") in seen, (p, seen)
+    assert any(p.endswith("manifest.json") or ".manifest.json.tmp" in p for p in seen)
+    assert (tmp_path / "root/blobs/x=1/a.bin").read_bytes() == b"hello"

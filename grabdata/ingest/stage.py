@@ -5,9 +5,12 @@ Parameters (``[ingest]`` in a pipeline TOML, or the ``grabdata ingest`` flags):
 ``sources``  files or folders (searched recursively for ``*.c3d``)
 ``subject``, ``object``, ``intent``  override what the file names say
 ``mcap``     write one MCAP per sequence (default true)
-``mcap_compression``  chunk compression of the MCAP: "lz4" (default: fastest to
-             write and read, Foxglove reads it), "zstd" (~10 % smaller on mocap
-             noise) or "" (none)
+``mcap_compression``  chunk compression of the MCAP: "" (none, the default:
+             marker coordinates are mostly noise in their low bits, so lz4 saved
+             ~5 % of the bytes for a third of the write time), "lz4" or "zstd"
+             (~20 % smaller, ~2x the write time)
+``mcap_crc`` chunk CRC-32s in the MCAP (default false: the manifest's BLAKE3
+             already covers every byte; CRCs cost ~0.1 s per 100 MB)
 """
 
 from __future__ import annotations
@@ -32,7 +35,8 @@ from grabdata.store import Artifact, Store, hash_file
 __all__ = ["INGEST", "find_c3d_files", "plan_ingest"]
 
 C3D_SUFFIXES = (".c3d",)
-MCAP_COMPRESSION = "lz4"  # see the module docstring
+MCAP_COMPRESSION = ""  # see the module docstring
+MCAP_CRC = False
 
 
 def find_c3d_files(sources: list[str | Path]) -> list[Path]:
@@ -104,6 +108,7 @@ def run_ingest(unit: WorkUnit, staging: Path, params: Mapping[str, Any]) -> tupl
                 write_markers_mcap(
                     staging / rel, times, rec.points, rec.labels, rec.residuals,
                     sequence_metadata=_sequence_metadata(rec, ident), compression=params.get("mcap_compression", MCAP_COMPRESSION),
+                    crc=bool(params.get("mcap_crc", MCAP_CRC)),
                 )
                 outputs.append((rel, "markers", schema.load("markers").tag))
         finally:

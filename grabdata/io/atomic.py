@@ -3,16 +3,97 @@
 A reader never sees half a file, and a write that fails part-way leaves nothing
 behind. Temporary names are hidden (``.name.tmp-<pid>``) and never end up in
 outputs, so they need not be reproducible.
+
+Deferred sync: a stage writes its outputs into a staging folder that the store
+moves into the root and records in the manifest afterwards. One ``fsync`` per
+staged file (and one per folder) costs ~3 ms each on this ext4 disk, several
+times a small file's whole ingest, and buys nothing: a crash before the commit
+discards the staging folder anyway. Inside :func:`deferred_sync` the atomic
+writes below that folder keep their temporary name and rename but skip the
+fsyncs; the store makes a whole batch durable at once (:func:`fsync_paths`)
+before the manifest names the files.
 """
 
 from __future__ import annotations
 
 import contextlib
 import os
-from collections.abc import Iterator
+import threading
+from collections.abc import Iterable, Iterator
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-__all__ = ["atomic_path", "atomic_write_bytes", "fsync_dir", "temp_name"]
+__all__ = ["atomic_path", "atomic_write_bytes", "deferred_sync", "fsync_dir", "fsync_file", "fsync_paths", "temp_name"]
+
+# Threads fsyncing a batch of files at once (fsync_paths).
+FSYNC_THREADS = 16
+
+# Folders (absolute, with a trailing separator) whose writes skip their fsyncs; see deferred_sync.
+_DEFERRED: dict[str, int] = {}
+_DEFERRED_LOCK = threading.Lock()
+
+
+@contextlib.contextmanager
+def deferred_sync(folder: str | os.PathLike[str]) -> Iterator[None]:
+    """Within the block, atomic writes below ``folder`` skip their fsyncs.
+
+    The caller promises to make the folder's files durable later, all at once
+    (:func:`fsync_paths`) before anything refers to them; the store does so in
+    ``commit``. Process-wide (writer threads of the block are covered) and
+    re-entrant.
+    """
+    key = os.path.join(os.path.abspath(folder), "")
+    with _DEFERRED_LOCK:
+        _DEFERRED[key] = _DEFERRED.get(key, 0) + 1
+    try:
+        yield
+    finally:
+        with _DEFERRED_LOCK:
+            _DEFERRED[key] -= 1
+            if not _DEFERRED[key]:
+                del _DEFERRED[key]
+
+
+def _deferred(path: str | os.PathLike[str]) -> bool:
+    if not _DEFERRED:
+        return False
+    p = os.path.abspath(path)
+    return any(p.startswith(key) or os.path.join(p, "") == key for key in _DEFERRED)
+
+
+def fsync_file(fh) -> None:
+    """fsync an open file (unless it lies below a :func:`deferred_sync` folder)."""
+    if not _deferred(fh.name):
+        os.fsync(fh.fileno())
+
+
+def fsync_paths(paths: Iterable[str | os.PathLike[str]]) -> None:
+    """fsync many files and folders at once (a folder's fsync makes the renames into it durable).
+
+    The fsyncs run on a small thread pool: concurrent fsyncs share the file
+    system's journal commits, so a batch of N small files costs a few commits
+    rather than N (~0.3 ms a file here against ~0.7 ms one by one). Precise,
+    unlike ``syncfs``, which also waits for every other process's dirty data.
+    """
+    unique = sorted({os.fspath(p) for p in paths})
+    if not unique:
+        return
+
+    def one(p: str) -> None:
+        fd = os.open(p, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        except OSError:
+            if not os.path.isdir(p):  # some file systems refuse fsync on folders: harmless there
+                raise
+        finally:
+            os.close(fd)
+
+    if len(unique) == 1:
+        one(unique[0])
+        return
+    with ThreadPoolExecutor(min(FSYNC_THREADS, len(unique)), thread_name_prefix="grabdata-fsync") as pool:
+        list(pool.map(one, unique))
 
 
 def temp_name(path: Path) -> Path:
@@ -21,7 +102,9 @@ def temp_name(path: Path) -> Path:
 
 
 def fsync_dir(folder: Path) -> None:
-    """Flush a directory entry (a rename) to disk; a no-op where unsupported."""
+    """Flush a directory entry (a rename) to disk; a no-op where unsupported or deferred."""
+    if _deferred(folder):
+        return
     try:
         fd = os.open(folder, os.O_RDONLY)
     except OSError:
@@ -39,8 +122,8 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
     """Yield a temporary path to write; on success it replaces ``path`` atomically.
 
     The caller writes the whole file to the yielded path (any writer that takes a
-    path). When the block ends normally the file is fsynced and renamed over
-    ``path``; when it raises, the temporary file is removed and ``path`` is left as
+    path). When the block ends normally the file is fsynced (unless deferred:
+    :func:`deferred_sync`) and renamed over ``path``; when it raises, the temporary file is removed and ``path`` is left as
     it was.
 
     Example::
@@ -53,8 +136,9 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
     tmp = temp_name(path)
     try:
         yield tmp
-        with open(tmp, "rb+") as fh:
-            os.fsync(fh.fileno())
+        if not _deferred(path):
+            with open(tmp, "rb+") as fh:
+                os.fsync(fh.fileno())
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):

@@ -75,7 +75,7 @@ from mcap.records import (
 )
 from mcap.writer import MCAP0_MAGIC
 
-from grabdata.io.atomic import fsync_dir
+from grabdata.io.atomic import fsync_dir, fsync_file
 from grabdata import __version__
 
 # --- schema versions -------------------------------------------------------
@@ -610,6 +610,11 @@ class McapSequenceWriter:
         Threads compressing chunks (and computing their CRCs) while the next
         ones are built; None: ``min(MAX_THREADS, usable CPUs)``. The file's
         bytes are the same for any value.
+    crc : bool
+        Write each chunk's CRC-32 (default). ``False`` writes 0, which the MCAP
+        spec defines as "do not validate": zlib's CRC runs at ~1 GB/s here, a
+        third of an uncompressed marker stream's write, and a file recorded in
+        a dataset root is already covered by the manifest's BLAKE3.
     """
 
     def __init__(
@@ -619,6 +624,7 @@ class McapSequenceWriter:
         compression: str = DEFAULT_COMPRESSION,
         chunk_size: int = CHUNK_SIZE,
         threads: int | None = None,
+        crc: bool = True,
     ) -> None:
         if compression not in ("zstd", "lz4", ""):
             raise ValueError(f"compression must be 'zstd', 'lz4' or '', got {compression!r}")
@@ -632,6 +638,7 @@ class McapSequenceWriter:
         self._compression = compression
         self._chunk_size = int(chunk_size)
         self._threads = threads
+        self._crc = bool(crc)
         self._tmp = self.path.with_name(f".{self.path.name}.tmp")
         self._file = open(self._tmp, "wb")
         self._closed = False
@@ -664,7 +671,7 @@ class McapSequenceWriter:
         try:
             self._finish()
             self._file.flush()
-            os.fsync(self._file.fileno())
+            fsync_file(self._file)
             self._file.close()
             os.replace(self._tmp, self.path)
             fsync_dir(self.path.parent)
@@ -939,7 +946,7 @@ class McapSequenceWriter:
         a pool while the next ones are built; results are written in order.
         """
         encode = self._encode_chunk
-        if self._threads == 1 or (count is not None and count <= 1):
+        if self._threads == 1 or (count is not None and count <= 1) or not (self._crc or self._compression):
             for records, times, offsets in chunks:
                 self._write_chunk(channel_id, records, times, offsets, *encode(records))
             return
@@ -955,8 +962,8 @@ class McapSequenceWriter:
                 self._write_chunk(channel_id, records, times, offsets, *job.result())
 
     def _encode_chunk(self, records: Any) -> tuple[int, Any]:
-        """records (bytes-like) → (CRC-32 of records, compressed records); thread-safe."""
-        return zlib.crc32(records), self._compress(records)
+        """records (bytes-like) → (CRC-32 of records or 0, compressed records); thread-safe."""
+        return zlib.crc32(records) if self._crc else 0, self._compress(records)
 
     def _write_chunk(
         self, channel_id: int, records: Any, log_times: np.ndarray, offsets: np.ndarray, crc: int, compressed: Any
@@ -1089,15 +1096,16 @@ def write_markers_mcap(
     sequence_metadata: Mapping[str, Any] | None = None,
     compression: str = DEFAULT_COMPRESSION,
     threads: int | None = None,
+    crc: bool = True,
 ) -> None:
     """Write a markers-only MCAP file in one call.
 
     times : (T,) float64 seconds; points : (T, M, 3) float32 metres, NaN where
     occluded; labels : (M,) str; residuals : (T, M) float32 metres or None;
     sequence_metadata : flat dict of str → str/number for ``grabdata.sequence``;
-    compression, threads : as for :class:`McapSequenceWriter`.
+    compression, threads, crc : as for :class:`McapSequenceWriter`.
     """
-    with McapSequenceWriter(path, compression=compression, threads=threads) as w:
+    with McapSequenceWriter(path, compression=compression, threads=threads, crc=crc) as w:
         w.add_metadata(SEQUENCE_METADATA_NAME, {SCHEMA_KEY: SEQUENCE_SCHEMA, **(sequence_metadata or {})})
         w.write_markers(times, points, labels, residuals)
 

@@ -40,6 +40,8 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from grabdata.io.atomic import fsync_file
+
 # --- identity ----------------------------------------------------------------
 APPLICATION_ID = "grabdata"
 # Namespace for recording ids: uuid5(RECORDING_NAMESPACE, sequence_id).
@@ -238,7 +240,7 @@ class SequenceRecording:
             self._stream.flush()
             self._stream.disconnect()  # closes the file sink, footer written
             with open(self._tmp, "rb+") as f:
-                os.fsync(f.fileno())
+                fsync_file(f)
             os.replace(self._tmp, self.path)
         except BaseException:
             self.abort()

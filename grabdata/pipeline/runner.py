@@ -92,7 +92,8 @@ def run_stage(
                 todo.append(unit)
         try:
             by_key = {u.key: u for u in todo}
-            args = [(stage.name, u, str(store.staging(u.key)), dict(params)) for u in todo]
+            area = str(store.staging_area(stage.name)) if todo else ""
+            args = [(stage.name, u, area, dict(params)) for u in todo]
             with Progress(
                 TextColumn(f"[bold]{stage.name}[/bold]"),
                 BarColumn(),
@@ -118,13 +119,13 @@ def run_stage(
                         pending.append((Path(result.staged), artifacts, (stage.name, unit.key)))
                         report.ran.append(result.key)
                     if pending and time.monotonic() - last_commit >= commit_every:
-                        store.commit_many(pending)
+                        store.commit_many(pending, cleanup=False)
                         pending, last_commit = [], time.monotonic()
                     if result.notes:
                         report.notes[result.key] = list(result.notes)
                     bar.update(task, advance=1, last=result.key)
                 if pending:
-                    store.commit_many(pending)
+                    store.commit_many(pending, cleanup=False)
         finally:
             store.clear_staging()
     return report

@@ -588,9 +588,8 @@ class RolloutWriter:
                 staged.extend((rel, name) for rel in stream.close())
             staged.extend((rel, STEP_TABLE) for rel in self._mcap_files)
             # Staged files are written without fsync (one per file costs ~20 ms here, as
-            # much as a short episode); one sync makes them all durable before the
-            # manifest names them.
-            os.sync()
+            # much as a short episode); the store's commit fsyncs the batch at once
+            # before the manifest names them.
             artifacts = []
             for rel, table in staged:
                 p = self._staging / rel

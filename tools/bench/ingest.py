@@ -9,8 +9,10 @@ Prints one JSON object. Per case (one 100-marker × 60,000-frame file; a folder 
 50 small files) it gives frames/s of grabdata's reader, of py-c3d's
 ``read_frames``, of ezc3d and of a raw ``numpy.fromfile`` of the same bytes (the
 physical limit), with ratios (from ``ingest_read.py``), plus frames/s of the whole
-ingest stage on one core (C3D read, Parquet tables and MCAP written, hashed and
-committed to a fresh root) and its ratio to py-c3d's ``read_frames`` alone.
+ingest stage with one worker (C3D read, Parquet tables and MCAP written on two
+threads, hashed, fsynced and committed to a fresh root; its CPU seconds beside
+it) and its ratio to py-c3d's ``read_frames`` alone; for the folder also with
+the CLI's default pool over all cores.
 Goals: reader ≥ 10× py-c3d and ≥ ¼ of raw; end-to-end ingest ≥ 3× py-c3d.
 """
 
@@ -18,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import sys
 import tempfile
@@ -38,17 +41,24 @@ from grabdata.store import Store  # noqa: E402
 GOAL_INGEST_VS_PYC3D = 3.0
 
 
-def time_ingest(paths: list[Path], work: Path, repeats: int) -> float:
-    """Best wall time of ingesting ``paths`` into a fresh root, one worker, no progress bar."""
-    best = float("inf")
+def time_ingest(paths: list[Path], work: Path, repeats: int, workers: int = 1) -> tuple[float, float]:
+    """(best wall time, its CPU time in this process) of ingesting ``paths`` into a fresh root, no progress bar.
+
+    ``workers`` = 1 runs the units in this process (the C3D read, then the
+    Parquet tables on one thread beside the MCAP on the other); more is the
+    CLI's default process pool over files.
+    """
+    best, cpu = float("inf"), 0.0
     for i in range(repeats):
-        root = work / f"root{i}"
-        t0 = time.perf_counter()
-        report = run_stage("ingest", Store(root), {"sources": [str(p) for p in paths]}, executor=LocalExecutor(1), progress=False)
-        best = min(best, time.perf_counter() - t0)
+        root = work / f"root{workers}_{i}"
+        t0, c0 = time.perf_counter(), time.process_time()
+        report = run_stage("ingest", Store(root), {"sources": [str(p) for p in paths]}, executor=LocalExecutor(workers), progress=False)
+        wall = time.perf_counter() - t0
+        if wall < best:
+            best, cpu = wall, time.process_time() - c0
         assert len(report.ran) == len(paths), report.failed
         shutil.rmtree(root)
-    return best
+    return best, cpu
 
 
 def main(argv=None) -> int:
@@ -77,16 +87,24 @@ def main(argv=None) -> int:
             (f"folder_{args.small_files}x_{args.markers}m_{args.small_frames}f", small, args.small_files * args.small_frames),
         ]:
             case = ingest_read.bench_case(name, paths, frames, args.repeats, args.skip_ezc3d)
-            seconds = time_ingest(paths, tmp / "work", args.repeats)
+            seconds, cpu = time_ingest(paths, tmp / "work", args.repeats)
             case["ingest_end_to_end_s"] = round(seconds, 5)
+            case["ingest_end_to_end_cpu_s"] = round(cpu, 5)
             case["ingest_end_to_end_frames_per_s"] = round(frames / seconds, 1)
             case["ingest_ratio_vs_pyc3d"] = round(case["ingest_end_to_end_frames_per_s"] / case["pyc3d_frames_per_s"], 2)
             case["meets_goals"] = bool(case["meets_goals"] and case["ingest_ratio_vs_pyc3d"] >= GOAL_INGEST_VS_PYC3D)
+            if len(paths) > 1 and (os.cpu_count() or 1) > 1:
+                # the CLI's default: a process pool over the files, all cores
+                seconds, _ = time_ingest(paths, tmp / "work", args.repeats, workers=os.cpu_count())
+                case["ingest_all_cores_s"] = round(seconds, 5)
+                case["ingest_all_cores_ratio_vs_pyc3d"] = round(frames / seconds / case["pyc3d_frames_per_s"], 2)
             cases.append(case)
     result = {
         "benchmark": "ingest",
         "goals": {"reader_vs_pyc3d": ingest_read.GOAL_VS_PYC3D, "reader_vs_raw": ingest_read.GOAL_VS_RAW, "ingest_vs_pyc3d": GOAL_INGEST_VS_PYC3D},
         "cores_used": 1,
+        "cpu_count": os.cpu_count(),
+        "load_1min": round(os.getloadavg()[0], 2),
         "cases": cases,
     }
     print(json.dumps(result, indent=2) if args.json else result)
