@@ -1,4 +1,4 @@
-"""Posed geometry from a root's pose tables: hand meshes from ``body_pose``, object poses from ``object_pose``.
+"""Posed geometry from a root's pose tables: hand and body meshes from ``body_pose``, object poses from ``object_pose``.
 
 Works on any root that holds the tables: the ground-truth root a synthetic
 capture writes, or a root the fitting stage has filled.
@@ -14,14 +14,15 @@ import numpy as np
 from grabdata.io import parquet
 from grabdata.query import find_table
 
-__all__ = ["HAND_MODELS", "PosedHand", "ObjectTrack", "posed_hands", "object_tracks"]
+__all__ = ["HAND_MODELS", "BODY_MODEL", "PosedHand", "ObjectTrack", "posed_hands", "posed_body", "object_tracks"]
 
 HAND_MODELS = {"right_hand": "right", "left_hand": "left"}
+BODY_MODEL = "body"  # body_pose rows of the whole body: pose = 63 body + 45 left + 45 right hand values
 
 
 @dataclass(frozen=True)
 class PosedHand:
-    """One hand over a sequence. vertices: (T, V, 3) float32 metres; faces: (F, 3) int32; parts: (V,) uint8 GRAB ids."""
+    """One hand (or the body) over a sequence. vertices: (T, V, 3) float32 metres; faces: (F, 3) int32; parts: (V,) uint8 GRAB ids."""
 
     model: str
     frames: np.ndarray
@@ -77,6 +78,37 @@ def posed_hands(root: str | Path, sequence: str, *, batch: int = 512) -> list[Po
             PosedHand(model, rows["frame"].to_numpy(), np.concatenate(verts), hand.faces.numpy().astype(np.int32), hand.part_labels.numpy().astype(np.uint8))
         )
     return out
+
+
+def posed_body(root: str | Path, sequence: str, *, batch: int = 256) -> PosedHand | None:
+    """The whole body of ``sequence`` (``body_pose`` rows of model ``body``) posed with BodyModel, or None.
+
+    Hands included: a body row's pose holds the 21 body joints and both hands
+    (``pose[:63]``, ``pose[63:108]`` left, ``pose[108:153]`` right).
+    """
+    import torch
+
+    from grabdata.models.body import BodyModel
+
+    path = _has(Path(root), sequence, "body_pose")
+    if path is None:
+        return None
+    t = parquet.read_table(path, "body_pose").to_pandas()
+    rows = t[t["model"] == BODY_MODEL].sort_values("frame")
+    if rows.empty:
+        return None
+    body = BodyModel()
+    cols = {c: np.stack(rows[c].to_numpy()).astype(np.float32) for c in ("global_orient", "pose", "transl", "betas")}
+    verts = []
+    with torch.no_grad():
+        for i in range(0, len(rows), batch):
+            s = slice(i, i + batch)
+            p = torch.from_numpy(cols["pose"][s])
+            o = body(torch.from_numpy(cols["global_orient"][s]), p[:, :63], p[:, 63:108], p[:, 108:153],
+                     torch.from_numpy(cols["transl"][s]), torch.from_numpy(cols["betas"][s]))
+            verts.append(o.vertices.numpy())
+    return PosedHand(BODY_MODEL, rows["frame"].to_numpy(), np.concatenate(verts), body.faces.numpy().astype(np.int32),
+                     body.part_labels.numpy().astype(np.uint8))
 
 
 def object_tracks(root: str | Path, sequence: str) -> list[ObjectTrack]:

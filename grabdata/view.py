@@ -2,8 +2,9 @@
 
 The recording holds the markers on a ``frame`` timeline (occluded markers
 absent), coloured by the Vicon model they belong to; the objects' meshes moved
-by their ``object_pose`` and the hands posed from ``body_pose`` where the root
-has them (after fitting), coloured per frame by contact and hand part (GRAB
+by their ``object_pose``, the hands (and, in whole-body captures, the body)
+posed from ``body_pose`` where the root has them (after fitting), the hands
+coloured per frame by contact and hand part (GRAB
 contact ids, :func:`grabdata.contact.export.part_colours`) where the root has a
 ``contact`` table; and, with ``truth=``, the ground truth of a synthetic
 capture beside them under ``truth/``.
@@ -16,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from grabdata.io.rrd import SequenceRecording
-from grabdata.poses import object_tracks, posed_hands
+from grabdata.poses import object_tracks, posed_body, posed_hands
 from grabdata.query import load_markers
 
 __all__ = ["RECORDINGS", "write_recording"]
@@ -24,6 +25,7 @@ __all__ = ["RECORDINGS", "write_recording"]
 RECORDINGS = "recordings"  # folder of the root that holds the .rrd views (not in the manifest)
 HAND_COLOUR = (224, 172, 138)  # skin, RGB
 TRUTH_HAND_COLOUR = (120, 200, 120)  # ground truth drawn green, beside the fit
+BODY_TINT = 0.6  # the body is drawn in a paler skin than the hands (share of the hand colour) so the grasp stands out
 OBJECT_COLOUR = (90, 130, 200)
 
 
@@ -93,6 +95,11 @@ def _add_geometry(rec: SequenceRecording, root: Path, sequence: str, times: np.n
         else:
             colours = np.tile(np.array(hand_colour, np.uint8), (hand.vertices.shape[1], 1))
         rec.mesh_sequence(f"{prefix}{hand.model}", times[hand.frames], hand.vertices, hand.faces, colours, frames=hand.frames)
+    body = posed_body(root, sequence)
+    if body is not None:
+        tint = np.round(np.array(hand_colour) * BODY_TINT + 255 * (1 - BODY_TINT)).astype(np.uint8)
+        rec.mesh_sequence(f"{prefix}{body.model}", times[body.frames], body.vertices, body.faces,
+                          np.tile(tint, (body.vertices.shape[1], 1)), frames=body.frames)
 
 
 def write_recording(root: str | Path, sequence: str, *, out: str | Path | None = None, truth: str | Path | None = None) -> Path:

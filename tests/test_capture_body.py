@@ -192,3 +192,28 @@ def test_body_betas_match_stature_and_hand_size():
     scale = b[BETA_NAMES.index("height")] * HEIGHT_GAIN / HAND_SIZE_GAIN + b[BETA_NAMES.index("hand_size")]
     assert abs(scale - 0.7) < 1e-9
     assert np.array_equal(b, cb.body_betas(1.82, hand, seed=5))
+
+
+def test_view_draws_the_body_mesh_beside_the_hands(session, tmp_path):
+    """grabdata view poses the body rows of body_pose (body + both hands) and records them as a mesh."""
+    from rerun.chunk import RrdReader
+
+    from grabdata.pipeline.executors import LocalExecutor
+    from grabdata.pipeline.runner import run_stage
+    from grabdata.poses import posed_body
+    from grabdata.view import write_recording
+
+    sequence = "s1_mug_lift_1"
+    body = posed_body(session.truth, sequence)
+    go, pose, tr, betas = _rows(session, sequence, "body")
+    m, out = _posed(go, pose, tr, betas)
+    assert body is not None and body.vertices.shape == tuple(out.vertices.shape)
+    np.testing.assert_allclose(body.vertices, out.vertices.numpy(), atol=2e-5)  # float32 posing of the same rows
+    assert body.faces.shape == tuple(m.faces.shape)
+
+    root = tmp_path / "root"
+    run_stage("ingest", Store(root), {"sources": [str(session.out)]}, executor=LocalExecutor(1), progress=False)
+    rrd = write_recording(root, sequence, truth=session.truth)
+    entities = {c.entity_path for c in RrdReader(rrd).stream()}
+    assert {"/world/truth/body", "/world/truth/right_hand", "/world/markers"} <= entities, entities
+    assert posed_body(root, sequence) is None  # an unfitted root has no body rows: nothing drawn
