@@ -16,7 +16,12 @@ from grabdata.io import parquet
 from grabdata.models.hand import HandModel
 from grabdata.models.parts import CONTACT_IDS
 from grabdata.objects import get_object
-from grabdata.objects.sdf import object_sdf, signed_distance
+from grabdata.contact import closest, nearest
+from grabdata.contact.gridread import grid_values
+from grabdata.contact.labels import CONTACT_DISTANCE
+from grabdata.contact.stage import HAND_BAND_MARGIN, OBJECT_BAND_MARGIN
+from grabdata.objects import sdf as objsdf
+from grabdata.objects.sdf import exact_signed_distance, object_sdf, signed_distance
 from grabdata.store import Artifact, Store, hash_file
 
 #: The fast path's distances may differ from the exact ones by this much (metres) in the band.
@@ -103,6 +108,95 @@ def test_object_to_hand_matches_exact_in_band(hand, name):
         cp_ref = np.einsum("nk,nkc->nc", ref.barycentric[0][inb], tri[ref.face[0][inb]])
         np.testing.assert_allclose(cp_fast, cp_ref, atol=1e-9)
         assert (fast_all.vertex[b, sub][inb] == ref.vertex[0][inb]).all()
+
+
+@pytest.mark.parametrize("name", ["mug", "wineglass", "stanfordbunny", "torussmall"])
+def test_fast_signed_distance_is_the_exact_one(name):
+    """contact.nearest.signed_distance (the grid's refinement) gives objects.sdf's exact distances and signs."""
+    obj = get_object(name)
+    rng = np.random.default_rng(3)
+    normals = trimesh.Trimesh(obj.vertices, obj.faces, process=False).vertex_normals
+    j = rng.integers(len(obj.vertices), size=600)
+    p = obj.vertices[j] + normals[j] * rng.uniform(-0.012, 0.012, (600, 1)) + rng.normal(0, 0.002, (600, 3))
+    p = np.concatenate([p, obj.vertices[:20]])  # and on the surface, at vertices
+    fast = nearest.signed_distance(obj.vertices, obj.faces, p)
+    ref = signed_distance(obj.vertices, obj.faces, p)
+    np.testing.assert_allclose(fast, ref, rtol=0, atol=1e-15)
+    assert (np.sign(fast) == np.sign(ref)).all()
+    np.testing.assert_allclose(fast[:60], exact_signed_distance(obj.vertices, obj.faces, p[:60]), rtol=0, atol=1e-12)
+
+
+def test_nearest_faces_is_measuring_every_candidate():
+    """The bounds only drop triangles that cannot be nearest: the same distance and face (ties to the lowest
+    id) as measuring every triangle, for points around a cube (whose corners and edges tie many faces)."""
+    obj = get_object("cubesmall")
+    tri = obj.vertices[obj.faces]
+    rng = np.random.default_rng(5)
+    corners = obj.vertices[rng.integers(len(obj.vertices), size=40)]
+    p = np.concatenate([rng.uniform(obj.vertices.min(0) - 0.01, obj.vertices.max(0) + 0.01, (300, 3)),
+                        corners * 1.05, corners * 0.97])  # beyond and inside the corners
+    P, F = len(p), len(tri)
+    m, key = np.tile(np.arange(F), P), np.repeat(np.arange(P), F)
+    d_all, _, _ = nearest._exact(p[key], tri[m])
+    d_all = d_all.reshape(P, F)
+    best = d_all.min(1)
+    cd = np.linalg.norm(p[key] - tri[m].mean(1), axis=1)
+    fb = nearest.face_bounds(tri)
+    k, f, d, w, _ = nearest.nearest_faces(fb, np.arange(F), m, key, key, tuple(p.T.copy()), cd, np.full(P, np.inf))
+    assert (k == np.arange(P)).all()
+    np.testing.assert_array_equal(d, best)
+    np.testing.assert_array_equal(f, [np.flatnonzero(row == row.min())[0] for row in d_all])
+    np.testing.assert_allclose(w.sum(1), 1.0, atol=1e-12)
+
+
+@pytest.mark.parametrize("name", ["mug", "wineglass"])
+def test_grid_values_are_the_grids_bytes(hand, name):
+    """gridread skips the fine levels only where they cannot apply: query's values, byte for byte."""
+    obj = get_object(name)
+    sdf = object_sdf(obj)
+    rng = np.random.default_rng(4)
+    near = obj.vertices[rng.integers(len(obj.vertices), size=20000)] + rng.normal(0, 0.004, (20000, 3))
+    for p in (_near_poses(hand, obj, 2, seed=5).reshape(-1, 3), rng.uniform(sdf.lo - 0.03, sdf.hi + 0.03, (20000, 3)),
+              near, np.round((near - sdf.lo) / 0.001) * 0.001 + sdf.lo):  # the last on every level's cell borders
+        p = np.ascontiguousarray(p)
+        with torch.no_grad():
+            ref = sdf.query(torch.from_numpy(p)).numpy()
+        assert np.array_equal(grid_values(sdf, p), ref)
+
+
+def test_distances_do_not_depend_on_the_batch(hand):
+    """Each frame's values are the same measured alone or in a batch (frames are chunked; byte-identical)."""
+    obj = get_object("mug")
+    sdf = object_sdf(obj)
+    faces = hand.faces.numpy()
+    pv = _near_poses(hand, obj, closest.CHUNK_FRAMES + 3, seed=21)  # two chunks, the second partial
+    kw = dict(band=CONTACT_DISTANCE + HAND_BAND_MARGIN, inside_band=CONTACT_BAND)
+    d = hand_to_object(sdf, pv, **kw)
+    whole = object_to_hand(pv, faces, obj.vertices, hand_sdf=d, band=CONTACT_DISTANCE + OBJECT_BAND_MARGIN)
+    for b in (0, closest.CHUNK_FRAMES + 1):
+        assert np.array_equal(hand_to_object(sdf, pv[b : b + 1], **kw), d[b : b + 1])
+        one = object_to_hand(pv[b : b + 1], faces, obj.vertices, hand_sdf=d[b : b + 1],
+                             band=CONTACT_DISTANCE + OBJECT_BAND_MARGIN)
+        for x, y in zip(whole, one):
+            assert np.array_equal(x[b : b + 1], y)
+
+
+def test_lazy_pseudo_normals_are_the_index_ones(hand):
+    """The object -> hand signs use face, edge and vertex normals computed for the winning features only:
+    the bytes objects.sdf._build_index computes for the whole posed hand."""
+    faces = hand.faces.numpy().astype(np.int64)
+    topo = closest.topology(faces, hand.num_vertices)
+    pv = _near_poses(hand, get_object("mug"), 2, seed=1)
+    F = len(faces)
+    face = np.tile(np.arange(F), 7)
+    feature = np.repeat(np.arange(7, dtype=np.int8), F)
+    for b in range(len(pv)):
+        ix = objsdf._build_index(pv[b], faces, topo.mates)
+        n = closest.pseudo_normals(pv, topo, np.full(len(face), b), face, feature)
+        assert np.array_equal(n[:F], ix.face_normals)
+        for k in range(3):
+            assert np.array_equal(n[(1 + k) * F : (2 + k) * F], ix.vertex_normals[faces[:, k]])
+            assert np.array_equal(n[(4 + k) * F : (5 + k) * F], ix.edge_normals[:, k])
 
 
 def _index_tip_on_face(side, obj, depth):

@@ -7,17 +7,21 @@ Two quantities, both in metres and both **positive outside, negative inside**
   surface. The hand vertices are moved into the object's frame
   (``x_obj = Rᵀ (x_world − t)``, the inverse of object_pose's
   ``x_world = R x_obj + t``) and looked up in the object's grid SDF
-  (:func:`grabdata.objects.sdf.object_sdf`, built once per object); vertices
-  inside the contact band get the exact distance (``query(refine=True)``).
+  (:func:`grabdata.objects.sdf.object_sdf`, built once per object, read by
+  :func:`grabdata.contact.gridread.grid_values`: ``query``'s bytes, without
+  the fine levels far from the surface); vertices inside the contact band
+  get the exact distance (:func:`grabdata.contact.nearest.signed_distance`:
+  what ``query(refine=True)`` computes, found with fewer tree queries).
   A hand vertex's penetration depth is ``-d`` where ``d < 0``.
 * object → hand: the signed distance of every object vertex to the posed
   hand's surface (the hand is not rigid, so no grid: exact point-to-mesh per
   frame), with the closest hand face and its barycentric weights (the S.4
-  correspondences) and the nearest hand vertex. Only the (object vertex,
-  hand face) pairs that can lie within the band are measured; they are found
-  rigorously from the hand faces the grid already places near the object (a
-  k-d tree over the object's vertices, built once, joined with one over
-  those faces). The rest report ``+inf``.
+  correspondences) and the nearest hand vertex. Only object vertices within
+  the band are measured, each against the few hand faces that bounds cannot
+  rule out (:mod:`grabdata.contact.closest`: the hand faces the grid places
+  near the object, joined with the object's vertices by k-d trees, a chunk
+  of frames at a time, then :func:`grabdata.contact.nearest.nearest_faces`).
+  The rest report ``+inf``.
 
 ``exact=True`` in either function replaces everything by the slow, obvious
 reference (brute force over every triangle, sign by winding number), for
@@ -28,14 +32,14 @@ Shapes: B frames, V hand vertices, F hand faces, N object vertices.
 
 from __future__ import annotations
 
-import functools
-import hashlib
 from typing import NamedTuple
 
 import numpy as np
-import torch
 from scipy.spatial import cKDTree
 
+from grabdata.contact import closest as _closest
+from grabdata.contact import gridread as _gridread
+from grabdata.contact import nearest as _nearest
 from grabdata.objects import sdf as _sdf
 from grabdata.objects.sdf import ObjectSDF, exact_signed_distance, winding_number
 
@@ -61,9 +65,6 @@ CONTACT_BAND = 0.010
 #: by up to twice the distance to the box; that slack is added per point.
 #: Used only to widen the object → hand prefilter, which stays rigorous.
 GRID_MARGIN = 0.004
-#: Face-size classes of the object → hand k-d tree joins (each joins at its
-#: own largest face radius; more classes, fewer wasted pairs, more calls).
-_RADIUS_CLASSES = 2
 #: Object vertices processed at once by the brute-force reference.
 _EXACT_POINTS = 256
 
@@ -107,12 +108,12 @@ def hand_to_object(object_sdf: ObjectSDF, points: np.ndarray, band: float = CONT
     if exact:
         d = exact_signed_distance(object_sdf.vertices, object_sdf.faces, flat) if len(flat) else np.zeros(0)
     else:
-        with torch.no_grad():
-            d = object_sdf.query(torch.from_numpy(flat), refine=True, refine_band=band).numpy()
-        deep = (d <= -band) & (d > -inside_band)  # penetrating deeper than band: exact down to inside_band
-        if deep.any():
-            d = d.copy()
-            d[deep] = _sdf.signed_distance(object_sdf.vertices, object_sdf.faces, flat[deep])
+        d = _gridread.grid_values(object_sdf, flat)  # the grid alone: ObjectSDF.query's bytes
+        # exact where the grid reads within band (what query(refine=True) refines) and where it reads
+        # inside, deeper than band, down to inside_band (penetration depths)
+        need = (np.abs(d) < band) | ((d <= -band) & (d > -inside_band))
+        if need.any():
+            d[need] = _nearest.signed_distance(object_sdf.vertices, object_sdf.faces, flat[need])
     return d.reshape(p.shape[:2])
 
 
@@ -131,37 +132,6 @@ class SurfaceDistance(NamedTuple):
     face: np.ndarray
     barycentric: np.ndarray
     vertex: np.ndarray
-
-
-@functools.lru_cache(maxsize=8)
-def _edge_mates(key: bytes, faces_bytes: bytes, F: int) -> np.ndarray:
-    """(F, 3) int64: the face across edge ab, bc, ca of each face (itself on a border)."""
-    f = np.frombuffer(faces_bytes, dtype=np.int64).reshape(F, 3)
-    e = np.stack([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]], axis=1).reshape(-1, 2)
-    _, inv = np.unique(np.sort(e, axis=1), axis=0, return_inverse=True)
-    inv = inv.reshape(-1)
-    order = np.argsort(inv, kind="stable")
-    mate = np.arange(3 * F)
-    # each undirected edge holds two half-edges (closed manifold): swap them
-    srt = inv[order]
-    pair = np.flatnonzero(srt[1:] == srt[:-1])
-    a, b = order[pair], order[pair + 1]
-    mate[a], mate[b] = b, a
-    return (mate // 3).reshape(F, 3)
-
-
-def _hand_index(vertices: np.ndarray, faces: np.ndarray, mates: np.ndarray) -> "_sdf._MeshIndex":
-    """The closest-point index of one posed hand (built per frame; no cache; adjacency from :func:`_edge_mates`)."""
-    return _sdf._build_index(vertices, faces, mates)
-
-
-@functools.lru_cache(maxsize=16)
-def _object_tree(key: bytes, vertices_bytes: bytes) -> cKDTree:
-    return cKDTree(np.frombuffer(vertices_bytes, dtype=np.float64).reshape(-1, 3))
-
-
-def _digest(a: np.ndarray) -> bytes:
-    return hashlib.blake2b(a.tobytes(), digest_size=16).digest()
 
 
 def _brute_closest(tri: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -188,65 +158,6 @@ def _brute_closest(tri: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return dist, face, bary
 
 
-def _closest_pairs(ix, faces: np.ndarray, tree: cKDTree, ov: np.ndarray, band: float):
-    """Exact closest hand-surface point of every object vertex closer than ``band`` to the hand.
-
-    faces: (m,) int64, the hand faces that may come within ``band`` of the
-    object (the caller's prefilter). A face f can hold a point within ``u``
-    of vertex o only if ``|o - c_f| - r_f <= u`` (c_f its centroid, r_f its
-    radius), for ``u = band`` and for ``u =`` the distance from o to its
-    nearest hand vertex (a point of the surface). One k-d tree join of the
-    faces' centroids with the object's vertices gives the pairs under the
-    first bound, the second prunes them, and the rest are measured exactly
-    (Ericson). Returns vertex ids (k,) int64 and, for them, distance (k,)
-    float64 (< band), face (k,) int64, barycentric (k, 3), feature (k,) int8
-    and nearest hand vertex (k,) int64. The joins run per face-size class
-    (:data:`_RADIUS_CLASSES`, split at radius quantiles), and the distance to each face's
-    bounding box, a tighter lower bound than the sphere's, prunes again.
-    """
-    empty = (np.zeros(0, np.int64), np.zeros(0), np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0, np.int8), np.zeros(0, np.int64))
-    rf = ix.face_radius[faces]
-    tri = ix.vertices[ix.faces[faces]]  # (m, 3, 3)
-    cen, lo, hi = tri.mean(1), tri.min(1), tri.max(1)
-    # one k-d tree join per face-size class: the join radius band + r_f stays tight
-    fi_, o_ = [], []
-    edges = np.quantile(rf, np.linspace(0, 1, _RADIUS_CLASSES + 1)[1:-1])
-    cls = np.searchsorted(edges, rf)
-    for c in range(_RADIUS_CLASSES):
-        sel = cls == c
-        if not sel.any():
-            continue
-        pairs = cKDTree(cen[sel]).sparse_distance_matrix(tree, band + float(rf[sel].max()), output_type="ndarray")
-        k = np.flatnonzero(sel)[pairs["i"]]
-        ok = pairs["v"] - rf[k] <= band
-        fi_.append(k[ok])
-        o_.append(pairs["j"][ok].astype(np.int64))
-    k, o = np.concatenate(fi_), np.concatenate(o_)
-    if len(o) == 0:
-        return empty
-    # a tighter lower bound: the distance to the face's bounding box
-    p = ov[o]
-    g = np.maximum(np.maximum(lo[k] - p, p - hi[k]), 0.0)
-    lb = np.sqrt((g * g).sum(1))
-    ok = lb <= band
-    k, o, lb = k[ok], o[ok], lb[ok]
-    if len(o) == 0:
-        return empty
-    fi = faces[k]
-    verts, inv = np.unique(o, return_inverse=True)
-    dv, vtx = ix.vertex_tree.query(ov[verts])
-    ok = lb <= dv[inv]
-    fi, o, inv = fi[ok], o[ok], inv[ok]
-    tri = ix.vertices[ix.faces[fi]]
-    w, feat = _sdf._closest_on_triangles(ov[o], tri[:, 0], tri[:, 1], tri[:, 2])
-    d = np.sqrt(((np.einsum("mk,mkc->mc", w, tri) - ov[o]) ** 2).sum(-1))
-    order = np.lexsort((fi, d, inv))  # per vertex: the nearest face, ties to the lowest face id
-    first = order[np.r_[True, inv[order][1:] != inv[order][:-1]]]
-    first = first[d[first] < band]
-    k = inv[first]
-    return verts[k], d[first], fi[first], w[first], feat[first], vtx[k]
-
-
 def object_to_hand(hand_vertices: np.ndarray, hand_faces: np.ndarray, object_vertices: np.ndarray,
                    hand_sdf: np.ndarray | None = None, band: float = CONTACT_BAND, exact: bool = False) -> SurfaceDistance:
     """Signed distance of every object vertex to the posed hand's surface, per frame.
@@ -264,11 +175,14 @@ def object_to_hand(hand_vertices: np.ndarray, hand_faces: np.ndarray, object_ver
     an object vertex o only if ``|sdf(q)| < band`` (o lies on the object's
     surface), and then, sdf being 1-Lipschitz, each corner i has ``|sdf| <=
     band + e_i`` (e_i the longest edge at that corner). Only those
-    faces are joined with the object's vertices (:func:`_closest_pairs`:
-    k-d trees, sphere, box and nearest-vertex bounds); the surviving pairs
-    are measured exactly and signed by the pseudo-normal of the closest
-    feature, as :func:`grabdata.objects.sdf.signed_distance` does.
-    Returns a :class:`SurfaceDistance`.
+    faces are joined with the object's vertices
+    (:func:`grabdata.contact.closest.closest_in_band`: k-d trees, then
+    sphere, plane, box and edge-line bounds against the nearest surface point
+    known); the few faces left per vertex are measured exactly, the nearest
+    wins (ties to the lowest face id), and it is signed by the pseudo-normal
+    of the closest feature, as :func:`grabdata.objects.sdf.signed_distance`
+    does. The nearest hand vertex comes from a k-d tree over the frame's
+    hand vertices. Returns a :class:`SurfaceDistance`.
     """
     hv = np.asarray(hand_vertices, dtype=np.float64)
     hf = np.ascontiguousarray(np.asarray(hand_faces), dtype=np.int64)
@@ -297,33 +211,31 @@ def object_to_hand(hand_vertices: np.ndarray, hand_faces: np.ndarray, object_ver
     hs = np.asarray(hand_sdf, dtype=np.float64)
     if hs.shape != hv.shape[:2]:
         raise ValueError(f"hand_sdf must be {hv.shape[:2]} (B, V), got {hs.shape}")
-    mates = _edge_mates(_digest(hf), hf.tobytes(), len(hf))
-    tree = _object_tree(_digest(ov), ov.tobytes())
+    topo = _closest.topology(hf, hv.shape[1])
+    tree, cols = _closest.point_tree(ov), _closest.point_columns(ov)
     lo, hi = ov.min(0), ov.max(0)
-    for b in range(B):
-        v = hv[b]
-        ix = _hand_index(v, hf, mates)
+    for s in range(0, B, _closest.CHUNK_FRAMES):
+        v = hv[s : s + _closest.CHUNK_FRAMES]
         # faces that may hold a point within band of the object's surface. A
         # lower bound on |sdf| at each hand vertex: the grid may read high by
         # GRID_MARGIN, and by 2x the distance beyond the object's box (the
         # grid's box is larger still: this only widens); and the surface lies
         # inside the object's box, so the distance to the box bounds it too.
-        box = np.linalg.norm(v - np.clip(v, lo, hi), axis=1)
-        lower = np.maximum(np.abs(hs[b]) - (GRID_MARGIN + 2 * box), box)
-        # sdf is 1-Lipschitz and a point q of the face is within e_i (the
-        # longest edge at corner i) of every corner i: |sdf(q)| >= max_i (lower_i - e_i)
-        tri = v[hf]
-        e = np.linalg.norm(tri - tri[:, [1, 2, 0]], axis=2)  # edges ab, bc, ca
-        reach = np.maximum(e, e[:, [2, 0, 1]])  # longest edge at a, b, c
-        near = (lower[hf] - reach).max(1) <= band
-        if not near.any():
+        box = np.linalg.norm(v - np.clip(v, lo, hi), axis=-1)
+        lower = np.maximum(np.abs(hs[s : s + len(v)]) - (GRID_MARGIN + 2 * box), box)
+        near = _closest.band_faces(v, topo, lower, band)
+        r = _closest.closest_in_band(v, hf, ov, tree, near, band, cols)
+        if len(r.point) == 0:
             continue
-        sel, d, f, w, feat, vtx = _closest_pairs(ix, np.flatnonzero(near), tree, ov, band)
-        if len(sel) == 0:
-            continue
-        p = ov[sel]
-        cp = _sdf.ClosestPoints(np.einsum("nj,njc->nc", w, v[hf[f]]), d, f, w, feat)
-        inside = ((p - cp.points) * _sdf._pseudo_normals(ix, cp)).sum(1) < 0
-        dist[b, sel] = np.where(inside, -d, d)
-        face[b, sel], bary[b, sel], vert[b, sel] = f, w, vtx
+        b = r.frame
+        p = ov[r.point]
+        cp = np.einsum("nj,njc->nc", r.barycentric, v[b[:, None], hf[r.face]])
+        inside = ((p - cp) * _closest.pseudo_normals(v, topo, b, r.face, r.feature)).sum(1) < 0
+        dist[s + b, r.point] = np.where(inside, -r.distance, r.distance)
+        face[s + b, r.point], bary[s + b, r.point] = r.face, r.barycentric
+        # the nearest hand vertex (whose part labels the contact), per frame
+        cuts = np.searchsorted(b, np.arange(len(v) + 1))
+        for k in np.flatnonzero(np.diff(cuts)):
+            i = slice(cuts[k], cuts[k + 1])
+            vert[s + k, r.point[i]] = cKDTree(v[k]).query(p[i])[1]
     return SurfaceDistance(dist, face, bary, vert)

@@ -22,7 +22,15 @@ point, the rest wherever the pose puts them), one torch/numpy thread:
   contact threshold + 2.5 mm outside and 10 mm inside, object → hand out to
   the threshold + 1 mm, + labels) against the brute-force reference of both
   directions (``exact=True``), and object → hand alone over the full 10 mm band;
+  the ``stage_*`` fields check those narrower bands against the reference
+  (largest error in mm, vertices skipped, signs);
 * the one-off grid build time.
+
+Every speed-up is given twice: ``speedup`` from wall-clock time and
+``cpu_speedup`` from the process's CPU time. Both measure one thread; on a
+shared machine the wall clock also counts other processes' work, and since
+the fast path and the reference run at different moments their loads differ
+(``load_average_1min_at_start`` / ``_at_end`` say how busy it was).
 
 ``trimesh.proximity.signed_distance`` is tried first; without rtree (not a
 grabdata dependency) it cannot run, and the JSON says so under
@@ -95,33 +103,50 @@ def bench_object(name: str, frames: int, ref_frames: int, seed: int) -> dict:
     hand_to_object(sdf, pv[:2])  # warm the torch tensors of the grid
 
     def best(fn):
-        """(seconds per frame, result): the fastest of REPEATS runs (the machine may be shared)."""
-        times, out = [], None
+        """(wall, cpu seconds per frame, result): the fastest of REPEATS runs, each clock on its own
+        (the machine may be shared: wall time then counts others' work, CPU time does not)."""
+        walls, cpus, out = [], [], None
         for _ in range(REPEATS):
-            t0 = time.perf_counter()
+            w0, c0 = time.perf_counter(), time.process_time()
             out = fn()
-            times.append((time.perf_counter() - t0) / frames)
-        return min(times), out
+            walls.append((time.perf_counter() - w0) / frames)
+            cpus.append((time.process_time() - c0) / frames)
+        return min(walls), min(cpus), out
 
-    fast_h2o, d = best(lambda: hand_to_object(sdf, pv))
-    fast_o2h, s = best(lambda: object_to_hand(pv, faces, sdf.vertices, hand_sdf=d))
+    def once(fn, n):
+        """(wall, cpu seconds per frame, result) of one run over n frames."""
+        w0, c0 = time.perf_counter(), time.process_time()
+        out = fn()
+        return (time.perf_counter() - w0) / n, (time.process_time() - c0) / n, out
+
+    fast_h2o, fast_h2o_cpu, d = best(lambda: hand_to_object(sdf, pv))
+    fast_o2h, _, s = best(lambda: object_to_hand(pv, faces, sdf.vertices, hand_sdf=d))
     stage_band = CONTACT_DISTANCE + OBJECT_BAND_MARGIN
     hand_band = CONTACT_DISTANCE + HAND_BAND_MARGIN
-    stage_h2o, ds = best(lambda: hand_to_object(sdf, pv, band=hand_band, inside_band=CONTACT_BAND))
-    rest, _ = best(lambda: contact_labels(ds, object_to_hand(pv, faces, sdf.vertices, hand_sdf=ds, band=stage_band), parts))
-    fast_contact = stage_h2o + rest
+    stage_h2o, stage_h2o_cpu, ds = best(lambda: hand_to_object(sdf, pv, band=hand_band, inside_band=CONTACT_BAND))
 
-    t0 = time.perf_counter()
-    ref = hand_to_object(sdf, pv[:ref_frames], exact=True)
-    exact_h2o = (time.perf_counter() - t0) / ref_frames
-    t0 = time.perf_counter()
-    ref_s = object_to_hand(pv[:1], faces, sdf.vertices, exact=True)
-    exact_contact = exact_h2o + (time.perf_counter() - t0)
+    def stage_rest():
+        surf = object_to_hand(pv, faces, sdf.vertices, hand_sdf=ds, band=stage_band)
+        return contact_labels(ds, surf, parts), surf
+
+    rest, rest_cpu, (_, ss) = best(stage_rest)
+    fast_contact, fast_contact_cpu = stage_h2o + rest, stage_h2o_cpu + rest_cpu
+
+    exact_h2o, exact_h2o_cpu, ref = once(lambda: hand_to_object(sdf, pv[:ref_frames], exact=True), ref_frames)
+    exact_o2h, exact_o2h_cpu, ref_s = once(lambda: object_to_hand(pv[:1], faces, sdf.vertices, exact=True), 1)
+    exact_contact, exact_contact_cpu = exact_h2o + exact_o2h, exact_h2o_cpu + exact_o2h_cpu
 
     band = np.abs(ref) < CONTACT_BAND
     err = np.abs(d[:ref_frames] - ref)[band]
     sband = np.abs(ref_s.distance) < CONTACT_BAND
     serr = np.abs(s.distance[:1] - ref_s.distance)[sband]
+    # the stage's narrower bands, where the table needs exact values: hand vertices out to the contact
+    # threshold and inside down to the full band (less the 2 mm level's reading error), object vertices
+    # out to the object band
+    hmask = (ref <= CONTACT_DISTANCE) & (ref > -(CONTACT_BAND - 0.002))
+    herr = np.abs(ds[:ref_frames] - ref)[hmask]
+    omask = np.abs(ref_s.distance) < stage_band
+    oerr = np.abs(ss.distance[:1] - ref_s.distance)[omask]
     return {
         "object": name,
         "object_vertices": int(len(obj.vertices)),
@@ -133,6 +158,9 @@ def bench_object(name: str, frames: int, ref_frames: int, seed: int) -> dict:
             "fast_frames_per_s": round(1 / fast_h2o, 2),
             "exact_frames_per_s": round(1 / exact_h2o, 4),
             "speedup": round(exact_h2o / fast_h2o, 1),
+            "fast_cpu_frames_per_s": round(1 / fast_h2o_cpu, 2),
+            "exact_cpu_frames_per_s": round(1 / exact_h2o_cpu, 4),
+            "cpu_speedup": round(exact_h2o_cpu / fast_h2o_cpu, 1),
             "band_vertices_checked": int(band.sum()),
             "max_error_in_band_mm": float(err.max() * 1e3) if len(err) else 0.0,
             "signs_agree": bool((np.sign(d[:ref_frames]) == np.sign(ref)).all()),
@@ -144,9 +172,20 @@ def bench_object(name: str, frames: int, ref_frames: int, seed: int) -> dict:
             "fast_frames_per_s": round(1 / fast_contact, 2),
             "exact_frames_per_s": round(1 / exact_contact, 4),
             "speedup": round(exact_contact / fast_contact, 1),
+            "fast_cpu_frames_per_s": round(1 / fast_contact_cpu, 2),
+            "exact_cpu_frames_per_s": round(1 / exact_contact_cpu, 4),
+            "cpu_speedup": round(exact_contact_cpu / fast_contact_cpu, 1),
+            "signs_agree": bool((np.sign(s.distance[:1][sband]) == np.sign(ref_s.distance[sband])).all()),
             "object_band_vertices_checked": int(sband.sum()),
             "max_object_error_in_band_mm": float(serr.max() * 1e3) if len(serr) else 0.0,
             "object_vertices_skipped_in_band": int((~np.isfinite(s.distance[:1]) & sband).sum()),
+            "stage_hand_vertices_checked": int(hmask.sum()),
+            "stage_max_hand_error_mm": float(herr.max() * 1e3) if len(herr) else 0.0,
+            "stage_object_vertices_checked": int(omask.sum()),
+            "stage_max_object_error_mm": float(oerr.max() * 1e3) if len(oerr) else 0.0,
+            "stage_object_vertices_skipped": int((~np.isfinite(ss.distance[:1]) & omask).sum()),
+            "stage_signs_agree": bool((np.sign(ds[:ref_frames]) == np.sign(ref)).all()
+                                      and (np.sign(ss.distance[:1][omask]) == np.sign(ref_s.distance[omask])).all()),
         },
     }
 
@@ -178,13 +217,16 @@ def main(argv: list[str] | None = None) -> dict:
         "torch": torch.__version__,
         "machine": platform.machine(),
         "load_average_1min_at_start": round(os.getloadavg()[0], 2),
-        "timing": f"fast paths: best of {REPEATS} runs over all frames; reference: one run over ref_frames",
+        "timing": (f"fast paths: best of {REPEATS} runs over all frames; reference: one run over ref_frames; "
+                   "speedup from wall-clock time, cpu_speedup from process CPU time (the same single thread; "
+                   "it leaves out other processes' load on a shared machine)"),
     }
     from grabdata.models.hand import HandModel
 
     result["hand_vertices"] = HandModel("right").num_vertices
     for k, name in enumerate(args.objects.split(",")):
         result["objects"].append(bench_object(name.strip(), args.frames, args.ref_frames, args.seed + k))
+    result["load_average_1min_at_end"] = round(os.getloadavg()[0], 2)
     if args.json:
         print(json.dumps(result, indent=2))
     else:
