@@ -73,7 +73,7 @@ def test_stage_i_moves_the_markers_towards_their_true_places(scene):
     noisy = points + np.random.default_rng(2).normal(scale=0.001, size=points.shape)
     init = mosh.random_ring_placement(shaped.faces.numpy(), ms.vertex, ms.offset, np.random.default_rng(3))
     start = latent_marker_error(mosh.rest_markers(shaped, init), ms.rest)
-    fit = bf.fit_body_placement(shaped, noisy, init, rounds=2, iterations=15)
+    fit = bf.fit_body_placement(shaped, noisy, init, iterations=30)
     err = latent_marker_error(fit.rest, ms.rest)
     assert np.median(err) < np.median(start) and len(fit.frames) == 12 and fit.poses.shape == (12, bf.NXB)
 

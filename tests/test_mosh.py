@@ -1,6 +1,7 @@
 """MoSh-style hand fitting: analytic Jacobians vs autograd, stage II and stage I on synthetic markers, determinism, the fit_hands stage."""
 
 import numpy as np
+import pandas as pd
 import pytest
 import torch
 
@@ -82,19 +83,42 @@ def test_stage_ii_is_deterministic_and_handles_missing_markers(hand, motion):
     assert v2v.mean() < 4.0, summary(v2v)
 
 
-def test_stage_i_recovers_placement_from_a_ring_start(hand, motion):
-    ms = nominal_marker_set("right", BETAS)
-    shaped = mosh.ShapedHand(hand, BETAS)
-    points, _ = _markers(hand, motion, ms)
-    rng = np.random.default_rng(2)
-    noisy = points + rng.normal(scale=0.001, size=points.shape)
-    init = mosh.random_ring_placement(hand.faces.numpy(), ms.vertex, ms.offset, np.random.default_rng(3))
-    start = latent_marker_error(mosh.rest_markers(shaped, init), ms.rest)
-    fit = mosh.fit_placement(shaped, noisy, init, names=ms.names, seed=0)
-    err = latent_marker_error(fit.rest, ms.rest)
-    assert len(fit.frames) == 12
-    assert np.median(err) < 4.0 and err.mean() < start.mean(), (summary(start), summary(err))
-    again = mosh.fit_placement(shaped, noisy, init, names=ms.names, seed=0)
+@pytest.fixture(scope="module")
+def session(tmp_path_factory):
+    """A 1 s synthetic capture (one subject lifting the mug; S.8 noise and drops), ingested: (capture, store)."""
+    from grabdata.capture import generate_session
+    from grabdata.pipeline.executors import LocalExecutor
+    from grabdata.pipeline.runner import run_stage
+    from grabdata.store import Store
+
+    tmp = tmp_path_factory.mktemp("session")
+    cap = generate_session(tmp / "cap", subjects=1, objects=["mug"], intents=["lift"], seconds=1, seed=0, progress=False)
+    store = Store(tmp / "root")
+    run_stage("ingest", store, {"sources": [str(cap.out / "s1")], "mcap": False}, executor=LocalExecutor(1), progress=False)
+    return cap, store
+
+
+def test_stage_i_recovers_placement_from_a_ring_start(session):
+    """S.8's protocol on a short capture: a random start in the 1-ring of each true marker vertex."""
+    from grabdata.fit.hands_stage import _points, hand_columns
+    from grabdata.query import load_markers, sequence_ids
+
+    cap, store = session
+    truth = pd.read_parquet(cap.truth / "marker_placement")
+    truth = truth[truth["model"].astype(str) == "right_hand"]
+    betas = np.asarray(pd.read_parquet(cap.truth / "body_pose", columns=["model", "betas"]).query("model == 'right_hand'")["betas"].iloc[0], np.float64)
+    names = list(truth["marker"])
+    m = load_markers(store.root, sequence_ids(store.root)[0])
+    points = _points(m, hand_columns(m.labels, "s1", names)[0])
+    shaped = mosh.ShapedHand(HandModel("right", dtype=torch.float64), betas)
+    true_rest = np.stack(truth["rest"].to_numpy()).astype(np.float64)
+    init = mosh.random_ring_placement(shaped.faces.numpy(), truth["vertex"].to_numpy(), truth["offset"].to_numpy(np.float64), np.random.default_rng(3))
+    start = latent_marker_error(mosh.rest_markers(shaped, init), true_rest)
+    fit = mosh.fit_placement(shaped, points, init, names=names, seed=0)
+    err = latent_marker_error(fit.rest, true_rest)
+    assert len(fit.frames) == min(mosh.STAGE_I_FRAMES, len(points))
+    assert np.median(err) < 3.0 and err.mean() < 0.5 * start.mean(), (summary(start), summary(err))
+    again = mosh.fit_placement(shaped, points, init, names=names, seed=0)
     assert again.rest.tobytes() == fit.rest.tobytes()
 
 
@@ -112,6 +136,73 @@ def test_shape_is_estimated_from_markers_when_there_is_no_template(hand, motion)
     assert abs(betas[0] - BETAS[0]) < 0.25  # overall size
     again, _ = mosh.fit_shape(hand, _true(ms), points[frames], start.x)
     assert again.tobytes() == betas.tobytes()
+
+
+def test_reprojection_slides_markers_across_faces_onto_the_skin(hand):
+    shaped = mosh.ShapedHand(hand, BETAS)
+    v, f = shaped.v_shaped.numpy(), shaped.faces.numpy()
+    ms = nominal_marker_set("right", BETAS)
+    tri = v[f[ms.face]]
+    surf = np.einsum("mk,mkc->mc", ms.barycentric, tri)
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    step = np.cross(n, tri[:, 1] - tri[:, 0])
+    step *= 0.006 / np.linalg.norm(step, axis=1, keepdims=True)  # 6 mm along the face's plane
+    moved = surf + step
+    adj = mosh.face_adjacency(f)
+    face, bary = mosh.reproject_to_surface(moved, ms.face, v, f, adj)
+    back = np.einsum("mk,mkc->mc", bary, v[f[face]])
+    # on the mesh, no farther than the old face's nearest point, and nearer than the point left hanging
+    for i in range(len(moved)):
+        _, _, d_own = mosh.closest_points_on_mesh(moved[i:i + 1], v, f[ms.face[i]:ms.face[i] + 1])
+        assert np.linalg.norm(back[i] - moved[i]) <= d_own[0] + 1e-12
+    assert (bary >= -1e-12).all() and np.allclose(bary.sum(1), 1)
+    assert (face != ms.face).sum() >= len(face) // 2  # most left their face
+    assert (shaped.part[f[face][:, 0]] == shaped.part[f[ms.face][:, 0]]).mean() > 0.8  # and stay on their segment
+    # a point already on the skin stays where it is
+    same_f, same_b = mosh.reproject_to_surface(surf, ms.face, v, f, adj)
+    np.testing.assert_allclose(np.einsum("mk,mkc->mc", same_b, v[f[same_f]]), surf, atol=1e-12)
+
+
+def test_stage_i_pose_terms_jacobian_matches_autograd(hand, motion):
+    shaped = mosh.ShapedHand(hand, BETAS)
+    terms = mosh.hand_pose_terms(shaped, 1.0, mosh.TWIST_SIGMA)
+    x = torch.from_numpy(motion[::20].copy())
+    x[0, 3:6] += 0.5  # over a joint limit somewhere
+    r, J = terms(x)
+    auto = torch.autograd.functional.jacobian(lambda z: terms(z)[0], x)  # (B, P, B, 51)
+    auto = torch.stack([auto[b, :, b] for b in range(len(x))])
+    np.testing.assert_allclose(J.numpy(), auto.numpy(), atol=1e-10)
+    # the twist rows: a spin about a joint's own bone costs, a bend across it does not
+    u = mosh.bone_axes(shaped)
+    z = torch.cat([torch.zeros(3), shaped.pose_mean, torch.zeros(3)])[None].double()
+    spun, bent = z.clone(), z.clone()
+    spun[0, 3 + 3 * 13:6 + 3 * 13] += 0.1 * u[13]
+    perp = torch.linalg.cross(u[13], torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64))
+    bent[0, 3 + 3 * 13:6 + 3 * 13] += 0.1 * perp / torch.linalg.norm(perp)
+    tw = lambda q: terms(q)[0][0, 90:]
+    assert abs(float(tw(spun)[13]) - 0.1 / mosh.TWIST_SIGMA) < 1e-9 and abs(float(tw(bent)[13])) < 1e-9
+
+
+def test_stage_i_solver_stays_at_the_truth_on_clean_markers(hand, motion):
+    """The joint solve (Schur complement, re-projection) from the true placement and poses stays there."""
+    ms = nominal_marker_set("right", BETAS)
+    shaped = mosh.ShapedHand(hand, BETAS)
+    points, _ = _markers(hand, motion, ms)
+    frames = np.arange(0, len(motion), 3)
+    terms = mosh.hand_pose_terms(shaped, 1e-4, None)
+    pl, x = mosh.solve_placement(shaped, points[frames], _true(ms), torch.from_numpy(motion[frames].copy()), terms, iterations=10)
+    err = latent_marker_error(mosh.rest_markers(shaped, pl), ms.rest)
+    assert err.max() < 0.2, err
+    # from a start 1-3 mm off on every marker, it comes back
+    rng = np.random.default_rng(5)
+    b = ms.barycentric + rng.uniform(-0.15, 0.15, (len(ms.face), 3))
+    start = mosh.Placement(ms.face, b / b.sum(1, keepdims=True), ms.offset)
+    e0 = latent_marker_error(mosh.rest_markers(shaped, start), ms.rest)
+    pl, _ = mosh.solve_placement(shaped, points[frames], start, torch.from_numpy(motion[frames].copy()), terms, iterations=30,
+                                 placement_sigma=1.0)
+    err = latent_marker_error(mosh.rest_markers(shaped, pl), ms.rest)
+    assert err.mean() < 0.25 * e0.mean(), (summary(e0), summary(err))
 
 
 def test_closest_points_on_mesh_find_surface_points(hand):
@@ -135,15 +226,14 @@ def test_pick_frames_prefers_fully_visible_frames():
     assert not (a == mosh.pick_frames(vis, 12, seed=5)).all()
 
 
-def test_fit_hands_stage_writes_tables_that_match_the_truth(tmp_path):
-    from grabdata.capture import generate_session
+def test_fit_hands_stage_writes_tables_that_match_the_truth(session, tmp_path):
     from grabdata.fit.metrics import evaluate
     from grabdata.pipeline.executors import LocalExecutor
     from grabdata.pipeline.runner import run_stage
     from grabdata.store import Store
     import grabdata.fit.hands_stage  # noqa: F401  (registers fit_hands)
 
-    cap = generate_session(tmp_path / "cap", subjects=1, objects=["mug"], intents=["lift"], seconds=1, seed=0, progress=False)
+    cap, _ = session
     hashes = []
     for name, workers in (("a", 1), ("b", 2)):  # b: a worker forked from a driver that ran torch
         store = Store(tmp_path / name)

@@ -16,9 +16,10 @@ capture's z-up world is folded into ``global_orient`` and ``transl``, as
   (:data:`TRACK_SIGMA`) towards the last frame solved; Jacobians by
   forward-mode autograd (analytic, :func:`grabdata.fit.mosh.skin_with_jacobian` on the body's tree).
 * Stage I (:func:`fit_body_placement`): the markers' latent placement on the
-  shaped rest mesh (barycentric slides within their faces, then a
-  re-projection onto the mesh), jointly with the poses of 12 frames, a
-  placement prior keeping each marker near its start.
+  shaped rest mesh jointly with the poses of 12 frames, by the hands' solver
+  (:func:`grabdata.fit.mosh.solve_placement`: markers slide over the mesh,
+  a placement prior keeps each near its start) with the body's prior
+  (:func:`body_pose_terms`).
 
 Everything is float64 with fixed iteration counts under
 :func:`grabdata.determinism.torch_fixed`: the same input gives the same bytes.
@@ -35,7 +36,7 @@ from grabdata.fit.rigid import kabsch
 from grabdata.models.body import NUM_BODY_JOINTS, PARENTS, BodyModel
 from grabdata.models.lbs import axis_angle_to_matrix
 
-__all__ = ["MIN_BODY_MARKERS", "NXB", "BODY_PRIOR_SIGMA", "ShapedBody", "body_markers", "fit_body_frames", "fit_body_placement"]
+__all__ = ["MIN_BODY_MARKERS", "NXB", "BODY_PRIOR_SIGMA", "STAGE_I_FRAMES", "ShapedBody", "body_markers", "body_pose_terms", "fit_body_frames", "fit_body_placement"]
 
 #: Unknowns per frame: global orient 3, 21 body joints × 3, translation 3.
 NXB = 3 + 3 * (NUM_BODY_JOINTS - 1) + 3
@@ -46,6 +47,15 @@ BODY_PRIOR_SIGMA = 1.0
 #: Loose against the markers (1 mm on a 0.5 m limb is 0.002 rad); it holds the joints whose
 #: markers are all missing in a frame where they were.
 TRACK_SIGMA = 0.2
+#: Stage I's frames (MoSh's 12: unlike the hands', more frames measured worse on the body, whose
+#: T-pose-centred prior pulls every extra frame's pose the same way).
+STAGE_I_FRAMES = 12
+#: Stage I: the limb joints whose twist about their own bone gets a prior (collars, shoulders, hips, knees, ankles;
+#: not the elbows, which carry the forearm's pronation).
+TWIST_JOINTS = (13, 14, 16, 17, 1, 2, 4, 5, 7, 8)
+#: Stage I: one sigma (radians) of that twist; None: no twist prior. On a synthetic capture
+#: (3 seeds) it took the body's stage I from 3.8 ± 2.9 to 2.8 ± 3.0 mm (median 2.9 → 1.4).
+BODY_TWIST_SIGMA = 0.1
 #: Fewer visible body markers than this in a sequence: no body fit.
 MIN_BODY_MARKERS = 10
 #: Joints whose markers give the rigid start of the root: pelvis, spine, neck, head, hips, collars.
@@ -205,86 +215,60 @@ def fit_body_frames(shaped: ShapedBody, placement: mosh.Placement, points, *, ch
     return x, np.where(n > 0, np.sqrt(d2.sum(1) / np.maximum(n, 1)), np.nan), n
 
 
-def fit_body_placement(shaped: ShapedBody, points, init: mosh.Placement, *, n_frames: int = 12, seed: int = 0, rounds: int = 3,
-                       iterations: int = 20, placement_sigma: float = mosh.PLACEMENT_SIGMA,
-                       prior_sigma: float = BODY_PRIOR_SIGMA) -> mosh.PlacementFit:
+def limb_axes(shaped: ShapedBody) -> dict[int, torch.Tensor]:
+    """Joint → (3,) float64 unit bone of the limb segment it turns (towards its one child), on the
+    shaped rest body: the collars, shoulders, hips, knees and ankles (:data:`TWIST_JOINTS`)."""
+    J = shaped.j_rest
+    child = {p: j for j, p in enumerate(_BP) if p >= 0 and sum(q == p for q in _BP) == 1}
+    return {j: (J[child[j]] - J[j]) / torch.linalg.norm(J[child[j]] - J[j]) for j in TWIST_JOINTS}
+
+
+def body_pose_terms(shaped: ShapedBody, prior_sigma: float = BODY_PRIOR_SIGMA, twist_sigma: float | None = BODY_TWIST_SIGMA):
+    """Stage I's pose terms of the body for :func:`grabdata.fit.mosh.solve_placement`: x (K, 69) → (r, J).
+
+    The Gaussian prior of ``prior_sigma`` radians on every body joint's
+    axis-angle (columns 3-65) and, with ``twist_sigma``, a prior on each limb
+    joint's twist about its own bone (:func:`limb_axes`; the gauge it fixes is
+    the hands' one, :data:`grabdata.fit.mosh.TWIST_SIGMA`). All terms are linear in x.
+    """
+    rows = torch.zeros(63, NXB, dtype=torch.float64)
+    rows[torch.arange(63), 3 + torch.arange(63)] = 1.0 / prior_sigma
+    if twist_sigma is not None:
+        axes = limb_axes(shaped)
+        tw = torch.zeros(len(axes), NXB, dtype=torch.float64)
+        for i, (j, u) in enumerate(axes.items()):
+            tw[i, 3 * j:3 * j + 3] = u / twist_sigma
+        rows = torch.cat([rows, tw])
+
+    def terms(x: torch.Tensor):
+        return x @ rows.T, rows.expand(len(x), -1, -1)
+
+    return terms
+
+
+def fit_body_placement(shaped: ShapedBody, points, init: mosh.Placement, *, n_frames: int = STAGE_I_FRAMES, seed: int = 0,
+                       iterations: int = 40, placement_sigma: float = mosh.PLACEMENT_SIGMA,
+                       prior_sigma: float = BODY_PRIOR_SIGMA, twist_sigma: float | None = BODY_TWIST_SIGMA) -> mosh.PlacementFit:
     """Stage I for the body: the latent marker placement, jointly with the poses of ``n_frames`` frames.
 
     points: (T, M, 3) float metres, NaN missing; init: the starting placement
     (its offsets are kept); the frames are picked by :func:`grabdata.fit.mosh.pick_frames`
-    with ``seed``. Each of ``rounds`` rounds runs ``iterations`` LM iterations on
-    (K poses, 2 M barycentric coordinates) and re-projects the markers onto the
-    rest mesh. Returns a :class:`~grabdata.fit.mosh.PlacementFit` (poses (K, 69)).
+    with ``seed``. Their poses start from stage II with ``init``; then
+    :func:`grabdata.fit.mosh.solve_placement` (the hands' solver: markers slide
+    over the rest mesh, Schur-complement LM, a placement prior keeping each
+    marker near its start) runs ``iterations`` steps on (K poses, 2 M
+    barycentric coordinates) with :func:`body_pose_terms`. Returns a
+    :class:`~grabdata.fit.mosh.PlacementFit` (poses (K, 69)).
     """
     M = len(init.face)
     obs_all = mosh._check_points(points, M)
     frames = mosh.pick_frames(np.isfinite(obs_all).all(-1), n_frames, seed)
     obs_np = obs_all[frames]
-    K = len(frames)
     mask_np = np.isfinite(obs_np).all(-1)
-    faces_np, vrest = shaped.faces.numpy(), shaped.v_shaped.numpy()
-    anchor = torch.from_numpy(mosh.rest_markers(shaped, init))
-    offset = torch.as_tensor(init.offset, dtype=torch.float64)
-    placement = init
-    n_pose = K * NXB
     with torch_fixed():
-        x = torch.from_numpy(fit_body_frames(shaped, init, obs_np, chunk=K, first_iterations=20)[0])
-        obs, mask = torch.from_numpy(np.nan_to_num(obs_np)), torch.from_numpy(mask_np)
-        w = mask[..., None].double() / mosh.MARKER_SIGMA
-        ps = 1.0 / prior_sigma
-        for _ in range(rounds):
-            rest_tri = shaped.v_shaped[shaped.faces[torch.as_tensor(placement.face)]]
-            face = placement.face
-
-            def split(z):
-                uv = z[n_pose:].reshape(M, 2)
-                return z[:n_pose].reshape(K, NXB), torch.cat([1 - uv.sum(1, keepdim=True), uv], 1)
-
-            def terms(xp, bary):
-                pl = mosh.Placement(face, bary.numpy(), init.offset)
-                keep = (mosh._face_point(rest_tri, bary, offset) - anchor) / placement_sigma
-                return pl, keep
-
-            def cost(zb):
-                xp, bary = split(zb[0])
-                pl, keep = terms(xp, bary)
-                r = (body_markers(shaped, pl, xp) - obs) * w
-                return ((r * r).sum() + ((xp[:, 3:66] * ps) ** 2).sum() + (keep * keep).sum())[None]
-
-            def system(zb):
-                xp, bary = split(zb[0])
-                pl, keep = terms(xp, bary)
-                m, dm, tri = mosh.markers_with_jacobian(shaped, pl, xp)
-                r = ((m - obs) * w).reshape(-1)
-                Jx = dm * w[..., None]  # (K, M, 3, 69)
-                duv = torch.stack([tri[:, :, 1] - tri[:, :, 0], tri[:, :, 2] - tri[:, :, 0]], -1) * w[..., None]  # (K, M, 3, 2)
-                J = torch.zeros(K, M * 3, n_pose + 2 * M, dtype=torch.float64)
-                for k in range(K):
-                    J[k, :, k * NXB:(k + 1) * NXB] = Jx[k].reshape(M * 3, NXB)
-                eye = torch.eye(M, dtype=torch.float64)
-                J[:, :, n_pose:] = (duv[:, :, :, None, :] * eye[None, :, None, :, None]).reshape(K, M * 3, 2 * M)
-                J = J.reshape(K * M * 3, -1)
-                H, g = J.T @ J, J.T @ r
-                idx = (torch.arange(K)[:, None] * NXB + 3 + torch.arange(63)[None]).reshape(-1)
-                H[idx, idx] += ps**2
-                g[idx] += ps**2 * xp[:, 3:66].reshape(-1)
-                dk = torch.stack([rest_tri[:, 1] - rest_tri[:, 0], rest_tri[:, 2] - rest_tri[:, 0]], -1) / placement_sigma  # (M, 3, 2)
-                blk = dk.transpose(1, 2) @ dk
-                for mm in range(M):
-                    sl = slice(n_pose + 2 * mm, n_pose + 2 * mm + 2)
-                    H[sl, sl] += blk[mm]
-                    g[sl] += dk[mm].T @ keep[mm]
-                c = (r * r).sum() + ((xp[:, 3:66] * ps) ** 2).sum() + (keep * keep).sum()
-                return c[None], g[None], H[None]
-
-            z = torch.cat([x.reshape(-1), torch.as_tensor(placement.barycentric[:, 1:]).reshape(-1)])[None]
-            z = mosh._lm(system, cost, z, iterations)[0]
-            x, bary_t = split(z)
-            surf = np.einsum("mk,mkc->mc", bary_t.numpy(), vrest[faces_np[placement.face]])
-            f, b, _ = mosh.closest_points_on_mesh(surf, vrest, faces_np)
-            placement = mosh.Placement(f, b, init.offset.copy())
-        prob = _BodyFrames(shaped, placement, obs, mask, prior_sigma)
-        x = mosh._lm(prob.system, prob.cost, x, 3)
+        x = torch.from_numpy(fit_body_frames(shaped, init, obs_np, chunk=len(frames), first_iterations=20, prior_sigma=prior_sigma)[0])
+        placement, x = mosh.solve_placement(shaped, obs_np, init, x, body_pose_terms(shaped, prior_sigma, twist_sigma),
+                                            iterations=iterations, placement_sigma=placement_sigma)
         pred = body_markers(shaped, placement, x).numpy()
     d2 = ((pred - obs_np) ** 2).sum(-1)[mask_np]
     return mosh.PlacementFit(placement, mosh.rest_markers(shaped, placement), frames, x.numpy(), float(np.sqrt(d2.mean())))

@@ -26,10 +26,10 @@ Parameters (the ``[fit_hands]`` table of a pipeline config):
 
 * ``betas_root``: a root whose ``body_pose`` holds each subject's betas (default: none);
 * ``estimate_shape``: without ``betas_root``, estimate the shape from the markers (default true) or use the mean shape (false);
-* ``stage_i_rounds``: stage I's LM rounds, each followed by re-projection onto the mesh (default 1: a second one helped on some synthetic sessions and hurt on others, e.g. the demo's 3.48 -> 3.89 mm);
 * ``seed``: stage I's frame picker and 1-ring start (default 0);
 * ``init``: ``"ring"`` (default, S.8's evaluation start) or ``"nominal"``;
-* ``stage_i_frames``: frames of stage I (default 12, MoSh's);
+* ``stage_i_frames``: frames of each hand's stage I (default :data:`grabdata.fit.mosh.STAGE_I_FRAMES`; MoSh's is 12);
+* ``body_stage_i_frames``: frames of the body's stage I (default :data:`grabdata.fit.body_fit.STAGE_I_FRAMES`);
 * ``body``: also fit the whole body (:mod:`grabdata.fit.body_fit`) where the sequence has the
   capture's 45 body markers (default true); its ``body_pose`` rows (model ``body``) carry
   63 body values then the left and right hand fits' 45 each, as :class:`~grabdata.models.body.BodyModel` takes them.
@@ -62,6 +62,8 @@ __all__ = ["FIT_HANDS", "nominal_marker_set", "hand_columns", "body_pose_table",
 SIDES = ("right", "left")
 #: Stage-I seed when the config gives none (frame picker and 1-ring start).
 DEFAULT_SEED = 0
+#: Frames of the shape estimate (spread over stage I's): its solve is dense in the frames' poses.
+SHAPE_FRAMES = 12
 
 
 def _subject_of(path: str) -> str:
@@ -234,7 +236,7 @@ def _run(unit: WorkUnit, staging: Path, params: Mapping[str, Any]) -> tuple[list
     root = Path(unit.payload["root"])
     subject = unit.payload["subject"]
     seed = int(params.get("seed", DEFAULT_SEED))
-    n_frames = int(params.get("stage_i_frames", 12))
+    n_frames = int(params.get("stage_i_frames", mosh.STAGE_I_FRAMES))
     m = load_markers(root, unit.key)
     others: dict = {}
 
@@ -257,10 +259,9 @@ def _run(unit: WorkUnit, staging: Path, params: Mapping[str, Any]) -> tuple[list
             notes.append(f"{model}: fewer than 3 of its markers in {unit.key}; no fit")
             continue
         estimate = not params.get("betas_root") and bool(params.get("estimate_shape", True))
-        rounds = int(params.get("stage_i_rounds", 1))
         shaped = mosh.ShapedHand(_hand(side), betas)
         init_kind = params.get("init", "ring")
-        key = (str(root), subject, side, unit.inputs["subject_markers"], seed, n_frames, init_kind, betas.tobytes(), estimate, rounds)
+        key = (str(root), subject, side, unit.inputs["subject_markers"], seed, n_frames, init_kind, betas.tobytes(), estimate)
         cached = _STAGE_I.get(key)
         if cached is not None:
             pfit, betas = cached
@@ -272,11 +273,12 @@ def _run(unit: WorkUnit, staging: Path, params: Mapping[str, Any]) -> tuple[list
             else:
                 rng = np.random.default_rng(np.random.SeedSequence([seed, SIDES.index(side), 0x1A]))
                 init = mosh.random_ring_placement(shaped.faces.numpy(), nominal.vertex, nominal.offset, rng)
-            pfit = mosh.fit_placement(shaped, pooled, init, names=names, n_frames=n_frames, seed=seed, rounds=rounds)
+            pfit = mosh.fit_placement(shaped, pooled, init, names=names, n_frames=n_frames, seed=seed)
             if estimate:
-                betas, _ = mosh.fit_shape(_hand(side), pfit.placement, pooled[pfit.frames], pfit.poses)
+                sub = np.unique(np.linspace(0, len(pfit.frames) - 1, min(SHAPE_FRAMES, len(pfit.frames))).round().astype(int))
+                betas, _ = mosh.fit_shape(_hand(side), pfit.placement, pooled[pfit.frames[sub]], pfit.poses[sub])
                 shaped = mosh.ShapedHand(_hand(side), betas)
-                pfit = mosh.fit_placement(shaped, pooled, init, names=names, n_frames=n_frames, seed=seed, rounds=rounds)
+                pfit = mosh.fit_placement(shaped, pooled, init, names=names, n_frames=n_frames, seed=seed)
             _STAGE_I[key] = (pfit, betas)
         if estimate:
             notes.append(f"{model}: no shape template (fit_hands.betas_root); betas estimated from the markers: "
@@ -285,7 +287,7 @@ def _run(unit: WorkUnit, staging: Path, params: Mapping[str, Any]) -> tuple[list
         frame_fits[model] = (ffit, betas)
         place_fits[model] = (names, pfit, _nearest_vertex(shaped, pfit.placement))
     if params.get("body", True):
-        body = _fit_body(m, unit, params, subject, seed, n_frames, subject_markers, frame_fits, notes)
+        body = _fit_body(m, unit, params, subject, seed, subject_markers, frame_fits, notes)
         if body is not None:
             frame_fits["body"], place_fits["body"], body_unknown = body
             seen_unknown = [u & body_unknown for u in seen_unknown]
@@ -314,7 +316,7 @@ def _body_model():
     return BodyModel(dtype=torch.float64)
 
 
-def _fit_body(m, unit, params, subject, seed, n_frames, subject_markers, frame_fits, notes):
+def _fit_body(m, unit, params, subject, seed, subject_markers, frame_fits, notes):
     """The body's stage I (cached per subject) and stage II, when the sequence has its markers.
 
     Returns (FrameFit with pose = 63 body + 45 left + 45 right hand values (the hand
@@ -325,6 +327,7 @@ def _fit_body(m, unit, params, subject, seed, n_frames, subject_markers, frame_f
     from grabdata.fit import body_fit
 
     names = list(body_marker_set(np.zeros(10)).names)  # the names do not depend on the shape
+    n_frames = int(params.get("body_stage_i_frames", body_fit.STAGE_I_FRAMES))
     cols, unknown = hand_columns(m.labels, subject, names)
     if sum(c >= 0 for c in cols) < body_fit.MIN_BODY_MARKERS:
         return None

@@ -30,14 +30,21 @@ against autograd); the iteration schedule is fixed, so the
 same input gives the same bytes (float64, deterministic algorithms, one thread).
 
 Stage I (:func:`fit_placement`) optimises, per subject and hand, the marker
-placements jointly with the poses of ``n_frames`` frames (MoSh's 12) picked by
-a seeded picker that prefers frames where every marker is visible. A
-placement's barycentric weights move freely (two per marker; the point may
-leave its face a little, on the face's plane), and after each round each point
-is re-projected to the nearest point of the rest mesh, which picks its face
-anew; the offset is the marker's known stand-off (MoSh fixes it too). Betas
-are known (GRAB S.8). One long round (40 LM iterations) measured better than
-several short ones: re-starting from re-projected points let the placement drift.
+placements jointly with the poses of ``n_frames`` frames picked by a seeded
+picker that prefers frames where every marker is visible
+(:func:`solve_placement`, shared with the body's stage I). A placement's two
+free barycentric weights move on its face's plane and after every LM step
+the point is re-projected onto the rest mesh near its face, so a marker
+slides across triangles; the normal offset is the marker's known stand-off
+(MoSh fixes it too). The normal equations are solved by a Schur complement
+on the 2 M placement unknowns (frames cost linearly, so stage I can afford
+many). Besides the model's pose prior and joint limits, stage I adds a prior
+on each finger joint's twist about its own bone (:data:`TWIST_SIGMA`):
+spinning a segment about its bone carries its one marker round the finger
+while the next joint undoes the spin in every frame, an exact gauge of a
+3-DoF joint that only a prior can fix, and the thumb's model prior is too
+wide to. A placement prior (:data:`PLACEMENT_SIGMA`) keeps each marker near
+its start. Betas are known (GRAB S.8).
 
 Example::
 
@@ -78,6 +85,14 @@ __all__ = [
     "random_ring_placement",
     "fit_frames",
     "fit_placement",
+    "solve_placement",
+    "hand_pose_terms",
+    "bone_axes",
+    "face_adjacency",
+    "reproject_to_surface",
+    "TWIST_SIGMA",
+    "PLACEMENT_SIGMA",
+    "STAGE_I_FRAMES",
     "fit_shape",
     "SHAPE_SIGMA",
 ]
@@ -96,6 +111,17 @@ PRIOR_WEIGHT = 1.0
 #: (the gauge: markers sliding together while the poses follow them). Tuned on
 #: synthetic captures: 0.005–0.02 m give stage-I medians within ~0.5 mm.
 PLACEMENT_SIGMA = 0.01
+#: Stage I: one sigma (radians) of a finger joint's twist about its own bone. A segment with one
+#: marker can spin about its bone with the marker while the child joint undoes the spin in every
+#: frame (an exact gauge of a 3-DoF joint); the thumb's model prior is too wide to hold it.
+TWIST_SIGMA = 0.05
+#: Stage I's frames per subject and hand. MoSh (and S.8's evaluation) use 12; the Schur-complement
+#: solve makes frames cheap, and more average the noise and the pose prior's pull over more poses
+#: (tools/bench/fit.py's session and the demo's, 6 seeds each: 12 → 96 frames took stage I from
+#: 3.3 ± 2.3 to 2.4 ± 2.2 mm and from 2.7 ± 1.7 to 1.9 ± 1.4 mm).
+STAGE_I_FRAMES = 96
+#: Stage I re-projects a marker onto the faces within this many vertex rings of its current face.
+REPROJECT_RINGS = 3
 #: Stage I without a subject template: the Gaussian prior on the shape coefficients
 #: (one sigma; the model's betas are unit-variance), the trade-off against 1 mm of marker error.
 SHAPE_SIGMA = 1.0
@@ -154,6 +180,7 @@ class ShapedHand:
         self.limit_lower = model.limit_lower.to(f64).reshape(45)
         self.limit_upper = model.limit_upper.to(f64).reshape(45)
         self.part = model.weights.argmax(1).numpy()
+        self.tips = model.tip_vertices.clone()  # (5,) thumb, index, middle, ring, pinky
 
     def skin(self, x: torch.Tensor, vertices: torch.Tensor | None = None) -> torch.Tensor:
         """Posed vertices: x (B, 51) = (global_orient, hand_pose, transl) → (B, S, 3) metres.
@@ -612,95 +639,190 @@ class PlacementFit:
     rms: float
 
 
-def fit_placement(shaped: ShapedHand, points, init: Placement, *, names=None, n_frames: int = 12, seed: int = 0,
-                  rounds: int = 1, iterations: int = 40, prior_weight: float = PRIOR_WEIGHT,
-                  placement_sigma: float = PLACEMENT_SIGMA) -> PlacementFit:
+def face_adjacency(faces: np.ndarray):
+    """Faces sharing a vertex: (F, F) scipy CSR of ones (a face is its own neighbour)."""
+    from scipy import sparse
+
+    faces = np.asarray(faces, np.int64)
+    F = len(faces)
+    fv = sparse.csr_matrix((np.ones(3 * F), (np.repeat(np.arange(F), 3), faces.reshape(-1))), shape=(F, int(faces.max()) + 1))
+    adj = (fv @ fv.T).tocsr()
+    adj.data[:] = 1.0
+    return adj
+
+
+def reproject_to_surface(points: np.ndarray, face: np.ndarray, vertices: np.ndarray, faces: np.ndarray, adjacency,
+                         rings: int = REPROJECT_RINGS) -> tuple[np.ndarray, np.ndarray]:
+    """Each point's nearest surface point among the faces within ``rings`` vertex rings of its current face.
+
+    points: (M, 3) metres; face: (M,) int64, each point's current face;
+    vertices (V, 3), faces (F, 3) int64: the mesh; adjacency: :func:`face_adjacency`.
+    Returns face (M,) int64 and barycentric (M, 3) float64 (inside the face).
+    Searching near the current face, not the whole mesh, keeps a marker on its
+    own finger where another finger's side lies close in the rest pose.
+    """
+    near = adjacency[np.asarray(face, np.int64)]
+    for _ in range(rings - 1):
+        near = near @ adjacency
+    near = near.tocsr()
+    near.sort_indices()
+    out_f = np.empty(len(points), np.int64)
+    out_b = np.empty((len(points), 3))
+    for i in range(len(points)):
+        cand = near.indices[near.indptr[i]:near.indptr[i + 1]]
+        f, b, _ = closest_points_on_mesh(points[i:i + 1], vertices, faces[cand])
+        out_f[i], out_b[i] = cand[f[0]], b[0]
+    return out_f, out_b
+
+
+def solve_placement(shaped, points, init: Placement, x0: torch.Tensor, pose_terms, *, iterations: int,
+                    placement_sigma: float = PLACEMENT_SIGMA, anchor: np.ndarray | None = None,
+                    rings: int = REPROJECT_RINGS) -> tuple[Placement, torch.Tensor]:
+    """Stage I's joint solve, shared by the hands and the body: the placement of M markers and K frames' poses.
+
+    shaped: a shaped model (:class:`ShapedHand`, or one with ``skin`` and
+    ``skin_with_jacobian`` such as the body's). points: (K, M, 3) float64
+    metres, NaN missing. init: the starting placement (offsets kept). The
+    placement prior pulls each marker's rest position towards ``anchor`` (M, 3)
+    metres (default init's), sigma ``placement_sigma`` metres. x0: (K, N)
+    float64 starting poses. pose_terms: x (K, N) → (r (K, P), J (K, P, N)),
+    the residuals of the pose prior and limits and their Jacobian
+    (:func:`hand_pose_terms`, :func:`grabdata.fit.body_fit.body_pose_terms`).
+
+    Levenberg-Marquardt, ``iterations`` fixed steps, on the K N pose and 2 M
+    barycentric unknowns. The Jacobian is the block one: each frame's pose its
+    own block; each marker's two barycentric columns ``dm/du = w (v1 - v0)``,
+    ``dm/dv = w (v2 - v0)`` of its posed face. The normal equations are solved
+    by the Schur complement on the markers (K small N x N solves and one
+    2 M x 2 M one), so frames cost linearly. After each step every marker is
+    re-projected onto the rest mesh near its face (:func:`reproject_to_surface`):
+    it slides across triangles and stays on the skin; a step is kept only if
+    the cost, evaluated there, went down. Returns (placement, x (K, N)).
+    """
+    obs_np = np.asarray(points, np.float64)
+    K, M = obs_np.shape[:2]
+    N = x0.shape[1]
+    mask = torch.from_numpy(np.isfinite(obs_np).all(-1))
+    obs = torch.from_numpy(np.nan_to_num(obs_np))
+    w = mask[..., None].double() / MARKER_SIGMA  # (K, M, 1)
+    faces_np, vrest_np = shaped.faces.numpy(), shaped.v_shaped.numpy()
+    adjacency = face_adjacency(faces_np)
+    offset = torch.as_tensor(init.offset, dtype=torch.float64)
+    anchor = torch.from_numpy(rest_markers(shaped, init) if anchor is None else np.asarray(anchor, np.float64))
+
+    def keep_terms(pl: Placement):
+        """Placement prior: residuals (M, 3) and their (M, 3, 2) Jacobian by (u, v)."""
+        tri = shaped.v_shaped[shaped.faces[torch.as_tensor(pl.face)]]  # (M, 3, 3)
+        keep = (_face_point(tri, torch.as_tensor(pl.barycentric), offset) - anchor) / placement_sigma
+        return keep, torch.stack([tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]], -1) / placement_sigma
+
+    def cost(x: torch.Tensor, pl: Placement) -> float:
+        r = (marker_positions(shaped, pl, x) - obs) * w
+        rp, keep = pose_terms(x)[0], keep_terms(pl)[0]
+        return float((r * r).sum() + (rp * rp).sum() + (keep * keep).sum())
+
+    def linearise(x: torch.Tensor, pl: Placement):
+        m, dm, tri = markers_with_jacobian(shaped, pl, x)
+        r = (m - obs) * w  # (K, M, 3)
+        Jx = dm * w[..., None]  # (K, M, 3, N)
+        Jp = torch.stack([tri[:, :, 1] - tri[:, :, 0], tri[:, :, 2] - tri[:, :, 0]], -1) * w[..., None]  # (K, M, 3, 2)
+        rp, Jr = pose_terms(x)
+        Hxx = torch.einsum("kmcn,kmco->kno", Jx, Jx) + Jr.transpose(1, 2) @ Jr
+        gx = torch.einsum("kmcn,kmc->kn", Jx, r) + (Jr.transpose(1, 2) @ rp[..., None])[..., 0]
+        Hxp = torch.einsum("kmcn,kmca->knma", Jx, Jp).reshape(K, N, 2 * M)
+        keep, dk = keep_terms(pl)
+        Hpp = torch.einsum("kmca,kmcb->mab", Jp, Jp) + dk.transpose(1, 2) @ dk  # (M, 2, 2): markers decouple
+        gp = torch.einsum("kmca,kmc->ma", Jp, r) + torch.einsum("mca,mc->ma", dk, keep)
+        c = float((r * r).sum() + (rp * rp).sum() + (keep * keep).sum())
+        return c, Hxx, gx, Hxp, torch.block_diag(*Hpp), gp.reshape(-1)
+
+    x, pl = x0.clone(), init
+    lam = LM_DAMPING
+    c, Hxx, gx, Hxp, Hpp, gp = linearise(x, pl)
+    for _ in range(iterations):
+        Axx = Hxx + lam * torch.diag_embed(torch.diagonal(Hxx, dim1=1, dim2=2) + 1e-6)
+        App = Hpp + lam * torch.diag(torch.diagonal(Hpp) + 1e-6)
+        Y = torch.linalg.solve(Axx, torch.cat([gx[..., None], Hxp], -1))  # (K, N, 1 + 2M)
+        S = App - torch.einsum("kna,knb->ab", Hxp, Y[..., 1:])
+        dp = torch.linalg.solve(S, -gp + torch.einsum("kna,kn->a", Hxp, Y[..., 0]))
+        dx = -(Y[..., 0] + Y[..., 1:] @ dp)
+        uv = torch.as_tensor(pl.barycentric[:, 1:]) + dp.reshape(M, 2)
+        bary = torch.cat([1 - uv.sum(1, keepdim=True), uv], 1).numpy()
+        surf = np.einsum("mk,mkc->mc", bary, vrest_np[faces_np[pl.face]])
+        f, b = reproject_to_surface(surf, pl.face, vrest_np, faces_np, adjacency, rings)
+        pl_new, x_new = Placement(f, b, pl.offset), x + dx
+        c_new = cost(x_new, pl_new)
+        if c_new < c:
+            x, pl = x_new, pl_new
+            c, Hxx, gx, Hxp, Hpp, gp = linearise(x, pl)
+            lam = max(lam * LM_DOWN, 1e-9)
+        else:
+            lam = min(lam * LM_UP, 1e9)
+    return pl, x
+
+
+def bone_axes(shaped: ShapedHand) -> torch.Tensor:
+    """(15, 3) float64 unit vectors: each finger joint's bone on the shaped rest hand (towards its child
+    joint; a chain's last joint towards its fingertip vertex), the frame its axis-angle is written in."""
+    J, V = shaped.j_rest, shaped.v_shaped
+    child = {int(p): j for j, p in enumerate(PARENTS) if p > 0}
+    tip = {3: 1, 6: 2, 9: 4, 12: 3, 15: 0}  # a chain's last joint -> its tip in shaped.tips
+    u = torch.stack([(J[child[j]] if j in child else V[shaped.tips[tip[j]]]) - J[j] for j in range(1, 16)])
+    return u / torch.linalg.norm(u, dim=1, keepdim=True)
+
+
+def hand_pose_terms(shaped: ShapedHand, prior_weight: float = PRIOR_WEIGHT, twist_sigma: float | None = TWIST_SIGMA):
+    """Stage I's pose terms of the hand for :func:`solve_placement`: x (K, 51) → (r (K, P), J (K, P, 51)).
+
+    The model's pose prior and joint limits (diagonal on hand_pose, columns
+    3-47) and, with ``twist_sigma`` (radians), a prior on each joint's twist
+    about its own bone (:func:`bone_axes`: the axis-angle's component
+    ``theta . u``, centred on the model's mean pose).
+    """
+    E = torch.zeros(90, NX, dtype=torch.float64)  # prior and limit rows → their hand_pose column
+    E[torch.arange(90), torch.cat([3 + torch.arange(45), 3 + torch.arange(45)])] = 1.0
+    T = t0 = None
+    if twist_sigma is not None:
+        u = bone_axes(shaped)
+        T = torch.zeros(15, NX, dtype=torch.float64)
+        for j in range(15):
+            T[j, 3 + 3 * j:6 + 3 * j] = u[j] / twist_sigma
+        t0 = (u * shaped.pose_mean.reshape(15, 3)).sum(1) / twist_sigma
+
+    def terms(x: torch.Tensor):
+        r, d = _prior_system(shaped, x, prior_weight)
+        J = d[..., None] * E
+        if T is not None:
+            r = torch.cat([r, x @ T.T - t0], 1)
+            J = torch.cat([J, T.expand(len(x), -1, -1)], 1)
+        return r, J
+
+    return terms
+
+
+def fit_placement(shaped: ShapedHand, points, init: Placement, *, names=None, n_frames: int = STAGE_I_FRAMES, seed: int = 0,
+                  iterations: int = 40, prior_weight: float = PRIOR_WEIGHT, placement_sigma: float = PLACEMENT_SIGMA,
+                  twist_sigma: float | None = TWIST_SIGMA) -> PlacementFit:
     """Stage I: the latent marker placement of one hand, jointly with the poses of ``n_frames`` frames.
 
     shaped: the hand with its (known) betas. points: (T, M, 3) float metres,
     NaN missing. init: the starting placement (M markers; its offsets are kept).
     names: (M,) marker names (palm markers give the wrist start). seed: the
-    frame picker's seed (:func:`pick_frames`). rounds x iterations: LM
-    iterations, with a re-projection of every marker onto the rest mesh after
-    each round (the joint problem has K * 51 + 2 M unknowns, solved densely). placement_sigma: metres, the prior keeping a marker near its
-    initial guess. Returns a :class:`PlacementFit`.
+    frame picker's seed (:func:`pick_frames`). The frames' poses start from
+    stage II on them with ``init``; then :func:`solve_placement` runs
+    ``iterations`` LM steps on poses and placement together, with the pose
+    terms of :func:`hand_pose_terms`. placement_sigma: metres, the prior
+    keeping a marker near its initial guess. Returns a :class:`PlacementFit`.
     """
     M = len(init.face)
     obs_np = _check_points(points, M)
     frames = pick_frames(np.isfinite(obs_np).all(-1), n_frames, seed)
     obs_np = obs_np[frames]
-    K = len(frames)
     mask_np = np.isfinite(obs_np).all(-1)
-    faces_np = shaped.faces.numpy()
-    vrest = shaped.v_shaped.numpy()
-    rest0 = rest_markers(shaped, init)
-    placement = init
     with torch_fixed():
-        # poses of the picked frames from the initial placement, each frame on its own
-        fit = fit_frames(shaped, init, obs_np, names=names, chunk=K, iterations=15, temporal_iterations=0, prior_weight=prior_weight)
-        x = torch.from_numpy(fit.x)
-        obs = torch.from_numpy(np.nan_to_num(obs_np))
-        mask = torch.from_numpy(mask_np)
-        offset = torch.as_tensor(init.offset, dtype=torch.float64)
-        anchor = torch.from_numpy(rest0)
-        w = mask[..., None].double() / MARKER_SIGMA  # (K, M, 1)
-        n_pose = K * NX
-        for _ in range(rounds):
-            rest_tri = shaped.v_shaped[shaped.faces[torch.as_tensor(placement.face)]]  # (M, 3, 3)
-            face, off = placement.face, init.offset
-
-            def split(z):
-                uv = z[n_pose:].reshape(M, 2)
-                return z[:n_pose].reshape(K, NX), torch.cat([1 - uv.sum(1, keepdim=True), uv], 1)
-
-            def cost(zb):
-                xp, bary = split(zb[0])
-                pl = Placement(face, bary.numpy(), off)
-                r = (marker_positions(shaped, pl, xp) - obs) * w
-                keep = (_face_point(rest_tri, bary, offset) - anchor) / placement_sigma
-                return ((r * r).sum() + (_prior_residuals(shaped, xp, prior_weight) ** 2).sum() + (keep * keep).sum())[None]
-
-            def system(zb):
-                xp, bary = split(zb[0])
-                pl = Placement(face, bary.numpy(), off)
-                m, dm, tri = markers_with_jacobian(shaped, pl, xp)
-                r = ((m - obs) * w).reshape(-1)
-                Jx = dm * w[..., None]  # (K, M, 3, 51)
-                duv = torch.stack([tri[:, :, 1] - tri[:, :, 0], tri[:, :, 2] - tri[:, :, 0]], -1) * w[..., None]  # (K, M, 3, 2)
-                Jfull = torch.zeros(K, M * 3, n_pose + 2 * M, dtype=torch.float64)
-                for k in range(K):
-                    Jfull[k, :, k * NX:(k + 1) * NX] = Jx[k].reshape(M * 3, NX)
-                eyeM = torch.eye(M, dtype=torch.float64)
-                Jfull[:, :, n_pose:] = (duv[:, :, :, None, :] * eyeM[None, :, None, :, None]).reshape(K, M * 3, 2 * M)
-                Jfull = Jfull.reshape(K * M * 3, -1)
-                H = Jfull.T @ Jfull
-                g = Jfull.T @ r
-                rp, dp = _prior_system(shaped, xp, prior_weight)  # (K, 90)
-                idx = (torch.arange(K)[:, None] * NX + 3 + torch.arange(45)[None]).reshape(-1)
-                H[idx, idx] += (dp[:, :45] ** 2 + dp[:, 45:] ** 2).reshape(-1)
-                g[idx] += (dp[:, :45] * rp[:, :45] + dp[:, 45:] * rp[:, 45:]).reshape(-1)
-                keep = ((_face_point(rest_tri, bary, offset) - anchor) / placement_sigma)  # (M, 3)
-                dk = torch.stack([rest_tri[:, 1] - rest_tri[:, 0], rest_tri[:, 2] - rest_tri[:, 0]], -1) / placement_sigma  # (M, 3, 2)
-                blk = dk.transpose(1, 2) @ dk  # (M, 2, 2)
-                for mm in range(M):
-                    sl = slice(n_pose + 2 * mm, n_pose + 2 * mm + 2)
-                    H[sl, sl] += blk[mm]
-                    g[sl] += dk[mm].T @ keep[mm]
-                c = (r * r).sum() + (rp * rp).sum() + (keep * keep).sum()
-                return c[None], g[None], H[None]
-
-            z = torch.cat([x.reshape(-1), torch.as_tensor(placement.barycentric[:, 1:]).reshape(-1)])[None]
-            z = _lm(system, cost, z, iterations)[0]
-            xp, bary_t = split(z)
-            x = xp
-            bary = bary_t.numpy()
-            # re-project each (possibly off-face) surface point onto the rest mesh
-            surf = np.einsum("mk,mkc->mc", bary, vrest[faces_np[placement.face]])
-            f, b, _ = closest_points_on_mesh(surf, vrest, faces_np)
-            placement = Placement(f, b, init.offset.copy())
-        # the poses again under the final (re-projected) placement
-        prob = _Frames(shaped, placement, obs, mask, prior_weight)
-        x = _lm(prob.system, prob.cost, x, 3)
+        fit = fit_frames(shaped, init, obs_np, names=names, chunk=len(frames), iterations=15, temporal_iterations=0, prior_weight=prior_weight)
+        placement, x = solve_placement(shaped, obs_np, init, torch.from_numpy(fit.x), hand_pose_terms(shaped, prior_weight, twist_sigma),
+                                       iterations=iterations, placement_sigma=placement_sigma)
         pred = marker_positions(shaped, placement, x).numpy()
     d2 = ((pred - obs_np) ** 2).sum(-1)[mask_np]
     rest = rest_markers(shaped, placement)

@@ -4,11 +4,13 @@ Examples::
 
     python tools/bench/fit.py --json
     python tools/bench/fit.py --json --seconds 4 --seeds 0,1,2 --objects mug,apple
+    python tools/bench/fit.py --json --frames 12        # S.8's 12 stage-I frames
 
 A synthetic session (1 subject; the capture adds S.8's 1 mm noise and drops
 up to 5 markers per frame, plus camera occlusion) is written to a temporary
 folder and ingested. For each seed and hand: stage I
-(:func:`grabdata.fit.mosh.fit_placement`, 12 frames picked with that seed,
+(:func:`grabdata.fit.mosh.fit_placement`, ``--frames`` frames picked with that seed
+(default: ``[fit_hands] stage_i_frames`` of ``grabdata/configs/grab.toml``, the pipeline's),
 started from random points in the 1-ring of the true marker vertices, betas
 known) on the subject's pooled frames, then stage II
 (:func:`grabdata.fit.mosh.fit_frames`) on every sequence with the fitted
@@ -50,7 +52,16 @@ def _truth(truth: Path):
     return bp, mp
 
 
-def bench(seconds: float, seeds: list[int], objects: list[str], intents: list[str]) -> dict:
+def _pipeline_frames() -> int:
+    """Stage I's frame count in the pipeline's config (grab.toml's [fit_hands] stage_i_frames)."""
+    from grabdata.pipeline.runner import load_config
+
+    cfg = load_config(Path(__file__).resolve().parents[2] / "grabdata" / "configs" / "grab.toml")
+    return int(cfg.get("fit_hands", {}).get("stage_i_frames", mosh.STAGE_I_FRAMES))
+
+
+def bench(seconds: float, seeds: list[int], objects: list[str], intents: list[str], n_frames: int | None = None) -> dict:
+    n_frames = _pipeline_frames() if n_frames is None else n_frames
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         cap = generate_session(tmp / "cap", subjects=1, objects=objects, intents=intents, seconds=seconds, seed=0, progress=False)
@@ -73,7 +84,7 @@ def bench(seconds: float, seeds: list[int], objects: list[str], intents: list[st
                 rng = np.random.default_rng(np.random.SeedSequence([seed, SIDES.index(side), 0x1A]))
                 init = mosh.random_ring_placement(shaped.faces.numpy(), truth_p["vertex"].to_numpy(), truth_p["offset"].to_numpy(np.float64), rng)
                 t = time.perf_counter()
-                pfit = mosh.fit_placement(shaped, pooled, init, names=names, seed=seed)
+                pfit = mosh.fit_placement(shaped, pooled, init, names=names, seed=seed, n_frames=n_frames)
                 t1.append(time.perf_counter() - t)
                 e1.append(latent_marker_error(pfit.rest, np.stack(truth_p["rest"].to_numpy())))
                 frames, elapsed = 0, 0.0
@@ -103,7 +114,8 @@ def bench(seconds: float, seeds: list[int], objects: list[str], intents: list[st
             "stage_ii_frames_per_second": float(np.median(fps)),
             "table_s1_mm": TABLE_S1,
             "protocol": {"seeds": seeds, "seconds": seconds, "objects": objects, "intents": intents, "frames": int(sum(len(m.times) for m in seqs.values())),
-                         "noise": "S.8: 1 mm per-axis Gaussian, up to 5 markers dropped per frame, plus camera occlusion", "stage_i_start": "random points in the 1-ring of the true marker vertices"},
+                         "noise": "S.8: 1 mm per-axis Gaussian, up to 5 markers dropped per frame, plus camera occlusion", "stage_i_start": "random points in the 1-ring of the true marker vertices",
+                         "stage_i_frames": n_frames},
             "torch_threads": 1,
             "machine": platform.processor() or platform.machine(),
         }
@@ -116,8 +128,9 @@ def main() -> None:
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--objects", default="mug")
     ap.add_argument("--intents", default="lift")
+    ap.add_argument("--frames", type=int, default=None, help="stage-I frames (default: grab.toml's [fit_hands] stage_i_frames)")
     args = ap.parse_args()
-    r = bench(args.seconds, [int(s) for s in args.seeds.split(",")], args.objects.split(","), args.intents.split(","))
+    r = bench(args.seconds, [int(s) for s in args.seeds.split(",")], args.objects.split(","), args.intents.split(","), args.frames)
     if args.json:
         print(json.dumps(r, indent=2))
         return
