@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import numpy as np
 
 import pytest
 import torch
@@ -93,6 +94,16 @@ def test_refinenet_iterates_with_fresh_distances(hand):
     out = net(rot, torch.zeros(B, 3), dist)
     assert out["rotmats"].shape == (B, 16, 3, 3) and out["transl"].shape == (B, 3)
     assert len(calls) == 3  # S.9.3: three iterations, distances recomputed before each
+    # untrained, the zero heads return the input exactly, in train mode (batch statistics, dropout) too
+    assert torch.allclose(out["rotmats"], rot, atol=1e-6) and torch.equal(out["transl"], torch.zeros(B, 3))
+    net.train()
+    tr = net(rot, torch.zeros(B, 3), dist)
+    assert torch.allclose(tr["rotmats"], rot, atol=1e-6) and torch.equal(tr["transl"], torch.zeros(B, 3))
+    # once the heads have weights, each iteration moves the hand and the next distances come from the moved one
+    with torch.no_grad():
+        net.out_t.weight.normal_(std=1e-3)
+    calls.clear()
+    net.eval()(rot, torch.zeros(B, 3), dist)
     assert not torch.equal(calls[1], calls[0])  # from the updated hand
     with pytest.raises(ValueError, match="distances must be"):
         net.step(torch.zeros(B, 10), torch.zeros(B, 96), torch.zeros(B, 3))
@@ -289,6 +300,30 @@ def test_mirrored_geometry_is_the_mirror_image(bank):
     a = bank.signed_distance(["mug"], R, p)
     b = bank.signed_distance(["mug#mirrored"], R, p * flip)
     assert torch.allclose(a, b, atol=1e-4)
+
+
+def test_mirrored_sdf_matches_the_mirrored_mesh(bank):
+    """Mirrored rows read the object's own grid through x -> -x: the exact distances of the mirrored mesh."""
+    from grabdata.grabnet.geometry import MirroredSDF
+    from grabdata.objects import get_object
+    from grabdata.objects.sdf import object_sdf, signed_distance
+
+    m = mirrored_object(get_object("mug"))
+    geo = bank.get("mug#mirrored")
+    assert isinstance(geo.sdf, MirroredSDF) and geo.sdf.base is bank.get("mug").sdf  # no grid of its own
+    rng = np.random.default_rng(0)
+    v = m.vertices[rng.choice(len(m.vertices), 300, replace=False)]
+    p = v + rng.normal(scale=0.004, size=v.shape)  # within a few mm of the surface, both sides
+    exact = signed_distance(m.vertices, m.faces, p)
+    grid = geo.sdf.query_numpy(p)
+    own = object_sdf(m, FAST_LEVELS).query_numpy(p)  # what a grid built on the mirrored mesh says
+    assert np.abs(grid - own).max() < 1e-6
+    assert np.abs(grid - exact).max() < 1e-3  # the 2 mm grid's interpolation error (0.75 mm here, at the thin wall)
+    assert np.array_equal(np.sign(grid[np.abs(exact) > 1e-3]), np.sign(exact[np.abs(exact) > 1e-3]))
+    t = torch.tensor(p, dtype=torch.float64, requires_grad=True)
+    d = geo.sdf.query(t)
+    d.sum().backward()
+    assert torch.allclose(d.detach(), torch.as_tensor(grid)) and torch.isfinite(t.grad).all()
 
 
 def test_unknown_object_is_an_input_error(bank):

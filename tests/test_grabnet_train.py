@@ -106,6 +106,52 @@ def test_one_epoch_reduces_the_loss(root, bank, tmp_path):
     assert meta["epoch"] == 1 and meta["train"]["lr"] == LR
 
 
+def test_ground_truth_cache_gives_the_uncached_losses(root, bank, monkeypatch):
+    """The cached ground-truth distance terms are the ones computed afresh; the cache stays within its cap."""
+    import grabdata.train.grabnet as tg
+
+    train = GrabNetDataset(root, "train")
+    raw = torch.utils.data.default_collate([train[i] for i in range(8)])
+    torch.manual_seed(0)
+    net = CoarseNet(CoarseNetConfig()).eval()
+    cold = _Context("cpu", 512, bank)
+    b = prepare_batch(raw, cold.hand, "cpu")
+    assert len(set(b.keys)) == 8  # one key per distinct frame
+    monkeypatch.setattr(tg, "GT_CACHE_FRAMES", 5)
+    warm = _Context("cpu", 512, bank)
+    cold.ground_truth = lambda b, pts=None: _Context.ground_truth(_Context("cpu", 512, bank), b, pts)  # never cached
+    runs = []
+    with torch.no_grad():
+        for ctx in (warm, warm, cold):  # fills the cache (5 of the 8 frames); 5 cached rows + 3 recomputed; uncached
+            torch.manual_seed(123)  # the same latent draw
+            runs.append(coarse_losses(net, ctx, b))
+    first, again, fresh = runs
+    assert len(warm._gt) == 5
+    for k in ("total", "dist_h", "dist_o", "mesh_rec"):
+        assert torch.allclose(first[k], fresh[k], rtol=1e-6, atol=1e-9), k
+        assert torch.allclose(again[k], fresh[k], rtol=1e-6, atol=1e-9), k
+    # a frame with another pose is another key
+    raw2 = dict(raw, transl=raw["transl"] + 0.01)
+    assert not set(prepare_batch(raw2, cold.hand, "cpu").keys) & set(b.keys)
+
+
+def test_coarsenet_starts_at_the_mean_translation(root, bank, tmp_path):
+    """CoarseNet's decoder starts its wrists at the training rows' mean translation, not at the centroid."""
+    from grabdata.train.grabnet import mean_translation
+
+    train = GrabNetDataset(root, "train")
+    t = np.stack([train[i]["transl"].numpy() for i in range(len(train))])
+    m = mean_translation(train)
+    assert np.allclose(m.numpy(), t.mean(0), atol=1e-6) and np.linalg.norm(t.mean(0)) > 0.02
+    assert np.allclose(mean_translation(train, max_rows=2).numpy(), t[[0, -1]].mean(0), atol=1e-6)
+    # the (all but) untrained decoder: its translation is the mean plus the tiny head weights' share
+    train_coarsenet(train, None, tmp_path, _config(epochs=1, max_batches=1, lr=1e-12), bank=bank)
+    net, _ = load_checkpoint(tmp_path / "coarsenet.pt")
+    with torch.no_grad():
+        out = net.decode(torch.zeros(4, 16), torch.stack([train[i]["bps"] for i in range(4)]))
+    assert (out["transl"] - m).norm(dim=-1).max() < 0.01
+
+
 def test_outputs_tables_plot_and_determinism(root, bank, tmp_path):
     runs = []
     for k in range(2):

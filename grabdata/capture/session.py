@@ -55,7 +55,7 @@ from __future__ import annotations
 import functools
 import os
 import zlib
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -231,16 +231,21 @@ def _precompute_grasps(keys: list[tuple], workers: int) -> None:
             _GRASPS[key] = _synthesize(key)[1:]
 
 
-def _session_grasps(people: Sequence[Subject], objects: Sequence[str], intents: Sequence[str], seconds: float) -> list[tuple]:
-    """Cache keys of every grasp a session will take (right hand always; left for offhand; lift's re-grasps)."""
+def _session_grasps(people: Sequence[Subject], objects: Sequence[str], intents: Sequence[str] | Mapping[str, Sequence[str]],
+                    seconds: float) -> list[tuple]:
+    """Cache keys of every grasp a session will take (right hand always; left for offhand; lift's re-grasps).
+
+    intents: the intents of every object, or each object's (``{object: [intent, ...]}``).
+    """
     from grabdata.capture.motions import SECONDS_PER_LIFT
 
-    regrasps = min(GRASP_VARIANTS, max(1, int(round(seconds / SECONDS_PER_LIFT)))) if "lift" in intents else 1
     keys = []
     for p in people:
         for o in objects:
+            its = intents[o] if isinstance(intents, Mapping) else intents
+            regrasps = min(GRASP_VARIANTS, max(1, int(round(seconds / SECONDS_PER_LIFT)))) if "lift" in its else 1
             keys += [_grasp_key(p, o, "right", k) for k in range(regrasps)]
-            if "offhand" in intents:
+            if "offhand" in its:
                 keys.append(_grasp_key(p, o, "left"))
     return keys
 
@@ -738,33 +743,51 @@ class SessionSummary:
                 "frames": self.frames, "sequences": self.sequences}
 
 
+def _intent_list(intents) -> list[str]:
+    intents = intents.split(",") if isinstance(intents, str) else intents
+    intents = [str(i).strip() for i in intents if str(i).strip()]
+    bad = [i for i in intents if i not in INTENTS]
+    if bad or not intents:
+        raise InputError(f"unknown intent(s) {', '.join(bad) or '(none given)'}; choose from: {', '.join(INTENTS)}")
+    return list(dict.fromkeys(intents))
+
+
+def _check_object_intents(object_intents, objects: list[str]) -> dict[str, list[str]]:
+    """``object_intents`` checked against the session's objects: ``{object: [intent, ...]}`` (may be empty)."""
+    if object_intents is None:
+        return {}
+    if not isinstance(object_intents, Mapping):
+        raise InputError(f"object_intents must map object names to intents, got {type(object_intents).__name__}")
+    stray = [str(o) for o in object_intents if o not in objects]
+    if stray:
+        raise InputError(f"object_intents names {', '.join(stray)}, not among the session's objects "
+                         f"({', '.join(objects)}); add them to objects too")
+    return {str(o): _intent_list(v) for o, v in object_intents.items()}
+
+
 def _check_args(subjects, objects, intents, seconds, repetitions) -> tuple[list[str], list[str]]:
     from grabdata.objects import list_objects
 
     known = set(list_objects())
     objects = objects.split(",") if isinstance(objects, str) else objects
-    intents = intents.split(",") if isinstance(intents, str) else intents
     objects = [str(o).strip() for o in objects if str(o).strip()]
-    intents = [str(i).strip() for i in intents if str(i).strip()]
     bad = [o for o in objects if o not in known]
     if bad or not objects:
         raise InputError(f"unknown object(s) {', '.join(bad) or '(none given)'}; choose from: {', '.join(sorted(known))}")
-    bad = [i for i in intents if i not in INTENTS]
-    if bad or not intents:
-        raise InputError(f"unknown intent(s) {', '.join(bad) or '(none given)'}; choose from: {', '.join(INTENTS)}")
+    intents = _intent_list(intents)
     if isinstance(subjects, bool) or not isinstance(subjects, (int, np.integer)) or subjects < 1:
         raise InputError(f"subjects must be a positive whole number, got {subjects!r}")
     if not (isinstance(seconds, (int, float)) and 0.5 <= seconds <= 600):
         raise InputError(f"seconds must be between 0.5 and 600, got {seconds!r}")
     if isinstance(repetitions, bool) or not isinstance(repetitions, (int, np.integer)) or repetitions < 1:
         raise InputError(f"repetitions must be a positive whole number, got {repetitions!r}")
-    return list(dict.fromkeys(objects)), list(dict.fromkeys(intents))
+    return list(dict.fromkeys(objects)), intents
 
 
 def generate_session(out: str | Path, *, subjects: int = 2, objects: Sequence[str] = DEFAULT_OBJECTS,
                      intents: Sequence[str] = INTENTS, seconds: float = DEFAULT_SECONDS, seed: int = 0,
                      repetitions: int = 1, progress: bool = True, workers: int | None = None,
-                     body: bool | None = None) -> SessionSummary:
+                     body: bool | None = None, object_intents: Mapping[str, Sequence[str]] | None = None) -> SessionSummary:
     """Write a synthetic capture session into ``out`` and return what was written.
 
     subjects: how many (``s1`` … ``sN``, shapes from ``seed``). objects:
@@ -774,8 +797,11 @@ def generate_session(out: str | Path, *, subjects: int = 2, objects: Sequence[st
     rich progress bar on stderr. workers: processes that synthesise the
     grasps (default: up to 4, one per core; the result does not depend on
     it). body: include the whole body (default :data:`BODY_MODEL`; see the
-    module docstring). Bad arguments raise
-    :class:`~grabdata.errors.InputError`.
+    module docstring). object_intents: ``{object: intents}`` for objects
+    (among ``objects``) that take other intents than ``intents``, e.g. extra
+    objects captured with one intent only (the demo's GrabNet training
+    objects); every sequence is the same as in a session without it. Bad
+    arguments raise :class:`~grabdata.errors.InputError`.
     """
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
@@ -783,6 +809,8 @@ def generate_session(out: str | Path, *, subjects: int = 2, objects: Sequence[st
     from grabdata.store import hash_config
 
     objects, intents = _check_args(subjects, objects, intents, seconds, repetitions)
+    overrides = _check_object_intents(object_intents, objects)
+    per_object = {o: overrides.get(o, intents) for o in objects}
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     config = {"subjects": int(subjects), "objects": objects, "intents": intents, "seconds": float(seconds),
@@ -790,9 +818,11 @@ def generate_session(out: str | Path, *, subjects: int = 2, objects: Sequence[st
     body = BODY_MODEL if body is None else bool(body)
     if body:
         config["body"] = True
+    if overrides:  # only when given: sessions without it keep their config hash
+        config["object_intents"] = overrides
     writer = _TruthWriter(out / "truth", hash_config(config))
     people = [make_subject(int(np.random.SeedSequence([int(seed), k]).generate_state(1)[0]), f"s{k + 1}") for k in range(subjects)]
-    plan = [(p, o, i, r) for p in people for o in objects for i in intents for r in range(1, repetitions + 1)]
+    plan = [(p, o, i, r) for p in people for o in objects for i in per_object[o] for r in range(1, repetitions + 1)]
     files, rows, frames = [], [], 0
     with writer.store.lock(), Progress(TextColumn("[bold]capture[/bold]"), BarColumn(), MofNCompleteColumn(),
                                         TimeElapsedColumn(), TextColumn("{task.fields[last]}"),
@@ -802,7 +832,7 @@ def generate_session(out: str | Path, *, subjects: int = 2, objects: Sequence[st
         writer.commit("model_parts", [("model_parts/model_parts.parquet", "model_parts", _parts_table(body))])
         bar.update(task, advance=1, last="model parts")
         caches = {p.name: _GraspCache(p) for p in people}
-        _precompute_grasps(_session_grasps(people, objects, intents, seconds),
+        _precompute_grasps(_session_grasps(people, objects, per_object, seconds),
                            workers if workers is not None else min(4, os.cpu_count() or 1))
         for person in people:
             sets = {s: _marker_set(s, tuple(person.betas.tolist())) for s in SIDES}

@@ -28,6 +28,7 @@ from grabdata.errors import InputError
 
 __all__ = [
     "MIRROR_SUFFIX",
+    "MirroredSDF",
     "SDF_CACHE_ENV",
     "N_OBJECT_POINTS",
     "GeometryBank",
@@ -59,6 +60,33 @@ def mirrored_object(obj):
         obj, name=obj.name + MIRROR_SUFFIX, vertices=obj.vertices * flip, faces=obj.faces[:, ::-1].copy(),
         markers=obj.markers * flip, marker_normals=obj.marker_normals * flip,
         cavity_point=None if obj.cavity_point is None else obj.cavity_point * flip)
+
+
+class MirroredSDF:
+    """The signed distance of an object's mirror image (x -> -x), read from the object's own grid.
+
+    The mirror image's distance at ``p`` is the object's at ``(-x, y, z)``
+    exactly, so mirrored rows (``grabnet_frame.mirrored``) need no grid of
+    their own: half the SDF builds of a mirrored training set (seconds per
+    object). Same methods as :class:`~grabdata.objects.sdf.ObjectSDF`'s
+    queries; ``base`` is the object's SDF.
+    """
+
+    def __init__(self, base) -> None:
+        self.base = base
+        self.name = base.name + MIRROR_SUFFIX
+
+    def query(self, points: torch.Tensor, **kw) -> torch.Tensor:
+        """Signed distance (...,) metres at (..., 3) points of the mirror image's frame (differentiable)."""
+        flip = torch.tensor([-1.0, 1.0, 1.0], dtype=points.dtype, device=points.device)
+        return self.base.query(points * flip, **kw)
+
+    def query_numpy(self, points: np.ndarray, **kw) -> np.ndarray:
+        """:meth:`query` on (N, 3) numpy points; (N,) float64 metres."""
+        return self.base.query_numpy(np.asarray(points, dtype=np.float64) * np.array([-1.0, 1.0, 1.0]), **kw)
+
+    def __repr__(self) -> str:
+        return f"MirroredSDF({self.base!r})"
 
 
 def row_names(objects, mirrored=None) -> list[str]:
@@ -186,18 +214,19 @@ class ObjectGeometry:
     n_points, seed: surface samples for the object-to-hand term.
     sdf_levels: the grid's ((spacing, band), ...) levels, metres (default
     :data:`grabdata.objects.sdf.DEFAULT_LEVELS`, 1 mm at the surface).
+    sdf: an SDF to use instead of building one (:class:`MirroredSDF` for mirror images).
     Holds ``sdf`` (:class:`~grabdata.objects.sdf.ObjectSDF`, object frame),
     ``centroid`` (3,) float64 metres, ``points`` (P, 3) and ``normals`` (P, 3)
     float32 tensors *centred* on the centroid (object axes).
     """
 
     def __init__(self, obj, n_points: int = N_OBJECT_POINTS, seed: int = 0, sdf_levels: tuple | None = None,
-                 cache_dir=None) -> None:
+                 cache_dir=None, sdf=None) -> None:
         from grabdata.objects.sdf import DEFAULT_LEVELS
 
         self.name = obj.name
         self.obj = obj
-        self.sdf = _cached_sdf(obj, tuple(sdf_levels) if sdf_levels else DEFAULT_LEVELS, cache_dir)
+        self.sdf = sdf if sdf is not None else _cached_sdf(obj, tuple(sdf_levels) if sdf_levels else DEFAULT_LEVELS, cache_dir)
         self.centroid = np.asarray(obj.centroid, dtype=np.float64)
         pts, nrm = sample_surface_normals(obj.vertices, obj.faces, int(n_points), seed)
         self.points = torch.as_tensor(pts - self.centroid, dtype=torch.float32)
@@ -232,8 +261,10 @@ class GeometryBank:
     def get(self, name: str) -> ObjectGeometry:
         if name not in self._geo:
             obj = self._objects.get(name)
+            sdf = None
             if obj is None and name.endswith(MIRROR_SUFFIX):
-                obj = mirrored_object(self.get(name[: -len(MIRROR_SUFFIX)]).obj)
+                base = self.get(name[: -len(MIRROR_SUFFIX)])
+                obj, sdf = mirrored_object(base.obj), MirroredSDF(base.sdf)
             if obj is None:
                 from grabdata.objects import get_object
 
@@ -241,7 +272,7 @@ class GeometryBank:
                     obj = get_object(name)
                 except (KeyError, ValueError) as exc:
                     raise InputError(f"object {name!r} is neither a catalog object nor a registered mesh ({exc})") from None
-            self._geo[name] = ObjectGeometry(obj, self.n_points, self.seed, self.sdf_levels, self.cache_dir)
+            self._geo[name] = ObjectGeometry(obj, self.n_points, self.seed, self.sdf_levels, self.cache_dir, sdf)
         return self._geo[name]
 
     def _on(self, name: str, device, dtype):

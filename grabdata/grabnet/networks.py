@@ -152,17 +152,22 @@ def init_pose6d(kind: str = "relaxed") -> torch.Tensor:
     return matrix_to_rotation_6d(axis_angle_to_matrix(aa)).reshape(NUM_JOINTS * 6)
 
 
-def _init_head(pose: nn.Linear, transl: nn.Linear, pose_bias: torch.Tensor | None) -> None:
+def _init_head(pose: nn.Linear, transl: nn.Linear, pose_bias: torch.Tensor | None, std: float = HEAD_INIT_STD) -> None:
     """Start the output heads near a neutral answer: tiny weights, and biases giving ``pose_bias``
     (CoarseNet: the relaxed hand, see :func:`init_pose6d`) or a zero update (RefineNet) and a zero translation.
 
     Not in GrabNet (torch's default init there); with it, the first steps
     start from a plausible hand at the object's centroid instead of random
     rotations and decimetre translations, and small splits train stably.
+    std: the weights' scale; 0 gives zero weights (RefineNet: an exact
+    identity at the start, in train mode too, see :class:`RefineNet`).
     """
     with torch.no_grad():
         for lin in (pose, transl):
-            nn.init.normal_(lin.weight, std=HEAD_INIT_STD)
+            if std > 0:
+                nn.init.normal_(lin.weight, std=std)
+            else:
+                nn.init.zeros_(lin.weight)
             nn.init.zeros_(lin.bias)
         if pose_bias is not None:
             pose.bias.copy_(pose_bias)
@@ -354,6 +359,13 @@ class RefineNet(nn.Module):
     its input and the next ones from the updated hand, as here). Each iteration
     adds the predicted ``Δθ6D`` and ``Δγ`` to the current 6-D pose and
     translation. Returns a dict with ``rotmats``, ``pose6d`` and ``transl``.
+
+    The output heads start at zero (a grabdata departure): the untrained net
+    returns its input exactly. With :data:`HEAD_INIT_STD` weights the
+    batch-normalised features of train mode gave each iteration ~2 cm of
+    random translation (~9 cm of vertex error over three), which a short
+    run never trained away: it left RefineNet worse than its noisy input and
+    undoing CoarseNet's thumb contacts.
     """
 
     def __init__(self, config: RefineNetConfig | None = None) -> None:
@@ -366,7 +378,7 @@ class RefineNet(nn.Module):
         self.rb3 = ResBlock(n_in + c.n_neurons, c.n_neurons, c.n_neurons)
         self.out_p = nn.Linear(c.n_neurons, NUM_JOINTS * 6)
         self.out_t = nn.Linear(c.n_neurons, 3)
-        _init_head(self.out_p, self.out_t, None)
+        _init_head(self.out_p, self.out_t, None, std=0.0)
         self.dout = nn.Dropout(c.dropout)
 
     def step(self, dist: torch.Tensor, pose6d: torch.Tensor, transl: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

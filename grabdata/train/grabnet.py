@@ -25,6 +25,11 @@ plus grabdata's joint-limit, pose-prior and penetration terms, near-contact
 ``dist_h`` weights and KL free bits; ``GRABNET_COARSE_WEIGHTS`` /
 ``GRABNET_REFINE_WEIGHTS`` are GrabNet's alone). CoarseNet's KL weight is
 annealed over ``kl_anneal_epochs``; its decoder starts from the relaxed hand.
+CoarseNet's decoder starts its translation at the training rows' mean
+(:func:`mean_translation`). RefineNet starts as the identity (zero output heads), its noisy fingers are
+clamped to the joint limits (:func:`prepare_batch`). Adam runs
+fused where torch has it; each frame's ground-truth distance terms are
+computed once and cached (:class:`_Context`).
 
 Outputs in ``out`` per net (``coarsenet`` / ``refinenet``):
 
@@ -95,6 +100,7 @@ __all__ = [
     "TrainResult",
     "coarse_losses",
     "load_checkpoint",
+    "mean_translation",
     "prepare_batch",
     "refine_losses",
     "save_checkpoint",
@@ -123,7 +129,10 @@ class TrainConfig:
 
     epochs: at most this many (early stopping may end sooner).
     batch_size: frames per step (GrabNet: 256; smaller suits a CPU).
-    lr: S.9.3's 5e-4. weight_decay: Adam's L2 (GrabNet ``reg_coef`` 5e-4).
+    lr: S.9.3's 5e-4 (GrabNet's batches are 256 and its runs long; on a few hundred frames in batches
+        of 32, a few hundred steps at 5e-4 left both nets worse than at 1e-4, the demo's rate: RefineNet
+        worse than its own input, CoarseNet's held-out grasps without the thumb in 1-2 of 3 seeds).
+        weight_decay: Adam's L2 (GrabNet ``reg_coef`` 5e-4).
     plateau_factor, plateau_patience: ReduceLROnPlateau (S.9.3: factor 0.1; patience 4 epochs: GrabNet
         keeps torch's default 10, which can never fire before its 8-epoch early stop).
     early_stopping: epochs without a better validation loss before stopping (S.9.3: 8).
@@ -197,7 +206,9 @@ class Batch:
     transl (B, 3) metres; betas (B, 10); R (B, 3, 3) object rotations;
     names: B geometry names (:func:`grabdata.grabnet.geometry.row_names`);
     verts (B, V, 3) metres, the ground-truth hand; noisy: RefineNet's input
-    ``(rotmats, transl)`` or None.
+    ``(rotmats, transl)`` or None; keys: B byte strings that identify each
+    row's ground truth (object name + the float32 bytes of its pose, shape
+    and object rotation): the key of :class:`_Context`'s ground-truth cache.
     """
 
     bps: torch.Tensor
@@ -208,6 +219,7 @@ class Batch:
     names: list[str]
     verts: torch.Tensor
     noisy: tuple[torch.Tensor, torch.Tensor] | None = None
+    keys: list[bytes] | None = None
 
     def __len__(self) -> int:
         return self.bps.shape[0]
@@ -220,7 +232,12 @@ def prepare_batch(batch: Mapping[str, Any], hand: HandModel, device, noise_gen: 
     """A collated dataset batch (GrabNetDataset keys) → :class:`Batch` on ``device``.
 
     RefineNet's noisy input comes from the ``noisy_*`` keys when present; else,
-    with ``noise_gen``, it is drawn here with S.9.1's variances.
+    with ``noise_gen``, it is drawn here with S.9.1's variances. Either way its
+    finger angles are clamped to the hand's joint limits (a grabdata
+    departure): RefineNet refines CoarseNet's hands, which the joint-limit
+    term keeps inside them; trained on noisy fingers bent past the limits,
+    its joint-limit term (5.3 of a total 6.0 at the start) taught it large
+    corrections that it then applied to in-limit hands too.
     """
     missing = [k for k in _REQUIRED if k not in batch]
     if missing:
@@ -231,11 +248,12 @@ def prepare_batch(batch: Mapping[str, Any], hand: HandModel, device, noise_gen: 
     verts = hand_vertices(hand, rot, f["transl"], betas)
     names = row_names(batch["object"], batch.get("mirrored"))
     noisy = None
+    lo, hi = hand.limit_lower.reshape(45).to(device), hand.limit_upper.reshape(45).to(device)
     if "noisy_hand_pose" in batch:
         ng = torch.as_tensor(batch["noisy_global_orient"]).to(device, torch.float32)
         nh = torch.as_tensor(batch["noisy_hand_pose"]).to(device, torch.float32)
         nt = torch.as_tensor(batch["noisy_transl"]).to(device, torch.float32)
-        noisy = (params_to_rotmats(ng, nh), nt)
+        noisy = (params_to_rotmats(ng, torch.minimum(torch.maximum(nh, lo), hi)), nt)
     elif noise_gen is not None:
         from grabdata.splits.noise import NoiseVariances
 
@@ -248,12 +266,26 @@ def prepare_batch(batch: Mapping[str, Any], hand: HandModel, device, noise_gen: 
         nh = f["hand_pose"] + draw(45, v.hand_pose)
         ng = f["global_orient"] + draw(3, v.global_orient)
         nt = f["transl"] + draw(3, v.transl)
-        noisy = (params_to_rotmats(ng, nh), nt)
-    return Batch(f["bps"], rot, f["transl"], betas, axis_angle_to_matrix(f["object_rotation"]), names, verts, noisy)
+        noisy = (params_to_rotmats(ng, torch.minimum(torch.maximum(nh, lo), hi)), nt)
+    gt = torch.cat([f[k] for k in ("global_orient", "hand_pose", "transl", "betas", "object_rotation")], 1)
+    keys = [n.encode() + b"\0" + row.tobytes() for n, row in zip(names, gt.detach().cpu().numpy())]
+    return Batch(f["bps"], rot, f["transl"], betas, axis_angle_to_matrix(f["object_rotation"]), names, verts, noisy, keys)
+
+
+#: Frames whose ground-truth distance terms a training run keeps (:class:`_Context`): (V + P) float32 each,
+#: ~13 kB at GrabNet's 2048 object points, ~210 MB when full; frames beyond it are recomputed every time.
+GT_CACHE_FRAMES = 16384
 
 
 class _Context:
-    """What the loss functions share: the hand model, its edges and faces, the object geometry."""
+    """What the loss functions share: the hand model, its edges and faces, the object geometry.
+
+    It also caches each frame's ground-truth distance terms (``h2o_gt``, the
+    ground-truth hand's signed distances to the object, and ``o2h_gt``, the
+    object points' to that hand): they do not depend on the net, yet cost
+    as much as the predicted ones (a third of a CoarseNet step on the CPU);
+    keyed by :attr:`Batch.keys`, for up to :data:`GT_CACHE_FRAMES` frames.
+    """
 
     def __init__(self, device, n_object_points: int = N_OBJECT_POINTS, bank: GeometryBank | None = None) -> None:
         self.device = torch.device(device)
@@ -262,6 +294,29 @@ class _Context:
         self.faces = self.hand.faces
         self.bank = bank or GeometryBank(n_points=n_object_points)
         self.kl_scale = 1.0  # KL annealing factor of the current epoch
+        self._gt: dict[tuple[bytes, bool], tuple[torch.Tensor, torch.Tensor | None]] = {}
+
+    @torch.no_grad()
+    def ground_truth(self, b: Batch, pts: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """``(h2o_gt (B, V), o2h_gt (B, P) or None)`` of a batch, metres; o2h only with ``pts`` (B, P, 3), the surface samples."""
+        want_o2h = pts is not None
+        keys = [(k, want_o2h) for k in b.keys] if b.keys is not None else None
+        miss = list(range(len(b))) if keys is None else [i for i, k in enumerate(keys) if k not in self._gt]
+        fresh: dict[int, tuple[torch.Tensor, torch.Tensor | None]] = {}
+        if miss:
+            r = torch.as_tensor(miss, device=b.verts.device)
+            verts = b.verts[r]
+            h2o = self.bank.signed_distance([b.names[i] for i in miss], b.R[r], verts)
+            o2h = object_to_hand(pts[r], verts, vertex_normals(verts, self.faces)) if want_o2h else None
+            for j, i in enumerate(miss):
+                fresh[i] = (h2o[j].clone(), None if o2h is None else o2h[j].clone())  # no view pins the batch
+                if keys is not None and len(self._gt) < GT_CACHE_FRAMES:
+                    self._gt[keys[i]] = fresh[i]
+            if len(miss) == len(b):
+                return h2o, o2h
+        rows = [fresh[i] if i in fresh else self._gt[keys[i]] for i in range(len(b))]
+        h2o = torch.stack([x[0] for x in rows])
+        return h2o, (torch.stack([x[1] for x in rows]) if want_o2h else None)
 
     def distances(self, b: Batch) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
         def fn(rot: torch.Tensor, tr: torch.Tensor) -> torch.Tensor:
@@ -277,9 +332,7 @@ def coarse_losses(net: CoarseNet, ctx: _Context, b: Batch, weights: LossWeights 
     h2o = ctx.bank.signed_distance(b.names, b.R, verts)
     pts, _ = ctx.bank.surface(b.names, b.R)
     o2h = object_to_hand(pts, verts, vertex_normals(verts, ctx.faces))
-    with torch.no_grad():
-        h2o_gt = ctx.bank.signed_distance(b.names, b.R, b.verts)
-        o2h_gt = object_to_hand(pts, b.verts, vertex_normals(b.verts, ctx.faces))
+    h2o_gt, o2h_gt = ctx.ground_truth(b, pts)
     return grabnet_loss(weights, verts=verts, verts_gt=b.verts, edges=ctx.edges, h2o=h2o, h2o_gt=h2o_gt,
                         o2h=o2h, o2h_gt=o2h_gt, mean=out["mean"], std=out["std"], **_pose_args(weights, ctx, out),
                         kl_scale=ctx.kl_scale)
@@ -298,8 +351,7 @@ def refine_losses(net: RefineNet, ctx: _Context, b: Batch, weights: LossWeights 
     out = net(b.noisy[0], b.noisy[1], ctx.distances(b))
     verts = hand_vertices(ctx.hand, out["rotmats"], out["transl"], b.betas)
     h2o = ctx.bank.signed_distance(b.names, b.R, verts)
-    with torch.no_grad():
-        h2o_gt = ctx.bank.signed_distance(b.names, b.R, b.verts)
+    h2o_gt, _ = ctx.ground_truth(b)
     return grabnet_loss(weights, verts=verts, verts_gt=b.verts, edges=ctx.edges, h2o=h2o, h2o_gt=h2o_gt,
                         **_pose_args(weights, ctx, out))
 
@@ -409,6 +461,16 @@ def _plot(history: list[dict], path: Path, name: str) -> None:
 # ----------------------------------------------------------------------------- the loop
 
 
+def _adam(net: torch.nn.Module, config: TrainConfig) -> torch.optim.Adam:
+    """Adam with torch's fused kernel where it runs (CPU and CUDA in torch >= 2.4): one pass over CoarseNet's
+    19 M parameters instead of a dozen (the for-each step took ~0.14 s of a ~0.45 s CPU step, fused ~0.03 s)."""
+    kw = dict(lr=config.lr, weight_decay=config.weight_decay)
+    try:
+        return torch.optim.Adam(net.parameters(), fused=True, **kw)
+    except (RuntimeError, TypeError, ValueError):
+        return torch.optim.Adam(net.parameters(), **kw)
+
+
 def _loader(ds, batch_size: int, shuffle: bool, seed: int, drop_last: bool):
     from torch.utils.data import DataLoader
 
@@ -458,7 +520,7 @@ def _fit(name: str, make_net: Callable[[], torch.nn.Module], loss_fn, train_ds, 
         torch.manual_seed(config.seed)
         ctx = _Context(device, config.n_object_points, bank)
         net = make_net().to(device)
-        opt = torch.optim.Adam(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+        opt = _adam(net, config)
         sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, "min", factor=config.plateau_factor,
                                                            patience=config.plateau_patience)
         noise_gen = torch.Generator().manual_seed(config.seed + 7919)
@@ -550,8 +612,30 @@ def train_coarsenet(train_ds, val_ds, out: str | Path, config: TrainConfig = Tra
     (see the module docstring). bps: the BPS basis spec recorded for sampling
     (default :data:`DEFAULT_BPS`). Returns a :class:`TrainResult`.
     """
-    return _fit("coarsenet", lambda: CoarseNet(net_config), lambda net, ctx, b: coarse_losses(net, ctx, b, weights),
+    def make() -> CoarseNet:
+        net = CoarseNet(net_config)
+        with torch.no_grad():
+            net.dec_trans.bias.copy_(mean_translation(train_ds))
+        return net
+
+    return _fit("coarsenet", make, lambda net, ctx, b: coarse_losses(net, ctx, b, weights),
                 train_ds, val_ds, out, config, net_config.to_json(), weights, bps, console, bank)
+
+
+def mean_translation(ds, max_rows: int = 4096) -> torch.Tensor:
+    """The mean ``transl`` (3,) float32 metres of up to ``max_rows`` rows spread evenly over ``ds``.
+
+    CoarseNet's decoder starts its translation there (a grabdata departure):
+    Adam moves a bias by about the learning rate per step, 0.5 mm at 5e-4,
+    so from the centroid the wrists of a few hundred steps' run stayed at
+    4-7 cm where the data has them at 12 cm, a hand RefineNet had never
+    seen and threw 10+ cm away.
+    """
+    n = len(ds)
+    if n == 0:
+        return torch.zeros(3)
+    idx = np.unique(np.linspace(0, n - 1, min(n, int(max_rows))).round().astype(np.int64))
+    return torch.stack([torch.as_tensor(ds[int(i)]["transl"], dtype=torch.float32) for i in idx]).mean(0)
 
 
 def train_refinenet(train_ds, val_ds, out: str | Path, config: TrainConfig = TrainConfig(),

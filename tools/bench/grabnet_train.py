@@ -9,7 +9,12 @@ What one training step costs (forward, GrabNet loss, backward, Adam), measured
 on frames of real optimised grasps of the cube (``grabdata.grabnet.data.grasp_frames``)
 after the object's SDF is built (a one-off per object):
 
-* ``coarsenet`` / ``refinenet``: whole steps as ``grabdata.train.grabnet`` runs them;
+* ``coarsenet`` / ``refinenet``: whole steps as ``grabdata.train.grabnet`` runs them (its
+  optimiser, fused Adam where torch has it; the ground-truth distance terms cached, as in
+  every epoch after the first);
+* ``coarsenet_uncached`` / ``refinenet_uncached``: the same with the ground-truth terms
+  recomputed every step (a first epoch), and ``coarsenet_foreach_adam``: with torch's default
+  (for-each) Adam instead of the fused one;
 * ``coarsenet_net_only``: the same network step with a plain vertex loss (no
   signed distances), i.e. what the geometry costs on top;
 * ``o2h``: the object-to-hand nearest-vertex search of one batch (2048 object
@@ -45,7 +50,8 @@ def main() -> None:
     from grabdata.grabnet import geometry
     from grabdata.grabnet.data import FrameDataset, grasp_frames
     from grabdata.grabnet.networks import CoarseNet, RefineNet, RefineNetConfig, hand_vertices
-    from grabdata.train.grabnet import _Context, coarse_losses, prepare_batch, refine_losses
+    import grabdata.train.grabnet as trainer
+    from grabdata.train.grabnet import TrainConfig, _adam, _Context, coarse_losses, prepare_batch, refine_losses
 
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -59,11 +65,12 @@ def main() -> None:
     out = {"batch_size": B, "threads": args.threads, "steps": args.steps, "device": "cpu",
            "hand_vertices": int(ctx.hand.num_vertices), "object_points": ctx.bank.n_points}
 
-    def stepper(net, loss_fn):
-        opt = torch.optim.Adam(net.parameters(), lr=5e-4)
+    def stepper(net, loss_fn, foreach: bool = False, context=None):
+        opt = torch.optim.Adam(net.parameters(), lr=5e-4, weight_decay=5e-4) if foreach else _adam(net, TrainConfig())
+        c = context or ctx
 
         def step():
-            losses = loss_fn(net, ctx, b)
+            losses = loss_fn(net, c, b)
             opt.zero_grad()
             losses["total"].backward()
             opt.step()
@@ -72,9 +79,20 @@ def main() -> None:
 
     cnet = CoarseNet().train()
     rnet = RefineNet(RefineNetConfig(n_vertices=ctx.hand.num_vertices)).train()
-    for name, fn in (("coarsenet", stepper(cnet, coarse_losses)), ("refinenet", stepper(rnet, refine_losses))):
+    for name, fn in (("coarsenet", stepper(cnet, coarse_losses)), ("refinenet", stepper(rnet, refine_losses)),
+                     ("coarsenet_foreach_adam", stepper(CoarseNet().train(), coarse_losses, foreach=True))):
         s = _time(fn, args.steps)
         out[name] = {"seconds_per_step": s, "samples_per_s": B / s}
+    cap = trainer.GT_CACHE_FRAMES
+    trainer.GT_CACHE_FRAMES = 0  # nothing cached: the ground truth is recomputed every step
+    try:
+        for name, net, fn in (("coarsenet_uncached", CoarseNet().train(), coarse_losses),
+                              ("refinenet_uncached", RefineNet(RefineNetConfig(n_vertices=ctx.hand.num_vertices)).train(),
+                               refine_losses)):
+            s = _time(stepper(net, fn, context=_Context("cpu", bank=ctx.bank)), args.steps)
+            out[name] = {"seconds_per_step": s, "samples_per_s": B / s}
+    finally:
+        trainer.GT_CACHE_FRAMES = cap
 
     def net_only_loss(net, ctx, b):
         o = net(b.bps, b.rotmats, b.transl)
