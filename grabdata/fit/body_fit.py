@@ -20,6 +20,12 @@ capture's z-up world is folded into ``global_orient`` and ``transl``, as
   (:func:`grabdata.fit.mosh.solve_placement`: markers slide over the mesh,
   a placement prior keeps each near its start) with the body's prior
   (:func:`body_pose_terms`).
+* Shape without a template (:func:`fit_body_shape`): the hands' estimate
+  (:func:`grabdata.fit.mosh.fit_shape`) on the body: LM over the betas and
+  stage I's poses, the placement held on the surface as it reshapes, a
+  N(0, :data:`~grabdata.fit.mosh.SHAPE_SIGMA`²) prior on the betas;
+  :func:`estimate_body_shape` runs stage I, the estimate, and stage I again on
+  the estimated shape (what ``fit_hands`` does without ``betas_root``).
 
 Everything is float64 with fixed iteration counts under
 :func:`grabdata.determinism.torch_fixed`: the same input gives the same bytes.
@@ -36,7 +42,8 @@ from grabdata.fit.rigid import kabsch
 from grabdata.models.body import NUM_BODY_JOINTS, PARENTS, BodyModel
 from grabdata.models.lbs import axis_angle_to_matrix
 
-__all__ = ["MIN_BODY_MARKERS", "NXB", "BODY_PRIOR_SIGMA", "STAGE_I_FRAMES", "ShapedBody", "body_markers", "body_pose_terms", "fit_body_frames", "fit_body_placement"]
+__all__ = ["MIN_BODY_MARKERS", "NXB", "BODY_PRIOR_SIGMA", "STAGE_I_FRAMES", "ShapedBody", "body_markers", "body_pose_terms", "estimate_body_shape",
+           "fit_body_frames", "fit_body_placement", "fit_body_shape"]
 
 #: Unknowns per frame: global orient 3, 21 body joints × 3, translation 3.
 NXB = 3 + 3 * (NUM_BODY_JOINTS - 1) + 3
@@ -56,6 +63,10 @@ TWIST_JOINTS = (13, 14, 16, 17, 1, 2, 4, 5, 7, 8)
 #: Stage I: one sigma (radians) of that twist; None: no twist prior. On a synthetic capture
 #: (3 seeds) it took the body's stage I from 3.8 ± 2.9 to 2.8 ± 3.0 mm (median 2.9 → 1.4).
 BODY_TWIST_SIGMA = 0.1
+#: Shape estimate: its LM iterations (dense in the frames' poses, so a fixed short schedule).
+SHAPE_ITERATIONS = 15
+#: Shape estimates of :func:`estimate_body_shape` (the first at the start placement, each later one at stage I's).
+SHAPE_ROUNDS = 2
 #: Fewer visible body markers than this in a sequence: no body fit.
 MIN_BODY_MARKERS = 10
 #: Joints whose markers give the rigid start of the root: pelvis, spine, neck, head, hips, collars.
@@ -272,3 +283,104 @@ def fit_body_placement(shaped: ShapedBody, points, init: mosh.Placement, *, n_fr
         pred = body_markers(shaped, placement, x).numpy()
     d2 = ((pred - obs_np) ** 2).sum(-1)[mask_np]
     return mosh.PlacementFit(placement, mosh.rest_markers(shaped, placement), frames, x.numpy(), float(np.sqrt(d2.mean())))
+
+
+def _shaped_with(base: ShapedBody, model: BodyModel, betas: torch.Tensor) -> ShapedBody:
+    """A copy of ``base`` whose rest vertices and body joints are functions of ``betas`` (k,) (differentiable)."""
+    k = betas.shape[0]
+    f64 = torch.float64
+    out = object.__new__(ShapedBody)
+    out.__dict__.update(base.__dict__)
+    out.v_shaped = model.v_template.to(f64) + torch.einsum("vck,k->vc", model.shapedirs[..., :k].to(f64), betas)
+    out.j_rest = (model.j_template.to(f64) + torch.einsum("jck,k->jc", model.joint_shapedirs[..., :k].to(f64), betas))[:NUM_BODY_JOINTS]
+    return out
+
+
+def fit_body_shape(model: BodyModel, placement: mosh.Placement, points, poses, *, iterations: int = SHAPE_ITERATIONS,
+                   n_betas: int = 10, shape_sigma: float = mosh.SHAPE_SIGMA, prior_sigma: float = BODY_PRIOR_SIGMA,
+                   twist_sigma: float | None = BODY_TWIST_SIGMA) -> tuple[np.ndarray, np.ndarray]:
+    """Stage I without a template: the body's shape coefficients from its markers.
+
+    The body's :func:`grabdata.fit.mosh.fit_shape`. model: the body. placement:
+    the markers' placement (kept fixed: its surface points move with the
+    shape). points: (K, M, 3) float metres, NaN missing: stage I's frames
+    (:attr:`~grabdata.fit.mosh.PlacementFit.frames`). poses: (K, 69) float64,
+    their poses, refitted jointly. Levenberg-Marquardt
+    (:func:`grabdata.fit.mosh._lm`) over (betas, K poses) at once, a fixed number
+    of iterations: the pose columns of the Jacobian analytic
+    (:func:`grabdata.fit.mosh.markers_with_jacobian`), the shape columns
+    forward-mode autograd through the shape space; the betas have the prior
+    N(0, shape_sigma²), the poses stage I's (:func:`body_pose_terms` on the mean
+    shape: all linear in the pose). Returns (betas (n_betas,) float64, poses (K, 69) float64).
+    """
+    obs_np = np.asarray(points, np.float64)
+    K, M = obs_np.shape[:2]
+    if obs_np.shape != (K, len(placement.face), 3) or np.shape(poses) != (K, NXB):
+        raise ValueError(f"fit_body_shape needs points (K, {len(placement.face)}, 3) and poses (K, {NXB}); got {obs_np.shape}, {np.shape(poses)}")
+    with torch_fixed():
+        mask = torch.from_numpy(np.isfinite(obs_np).all(-1))
+        obs = torch.from_numpy(np.nan_to_num(obs_np))
+        w = mask[..., None].double() / mosh.MARKER_SIGMA  # (K, M, 1)
+        base = ShapedBody(model, np.zeros(n_betas))
+        terms = body_pose_terms(base, prior_sigma, twist_sigma)
+        k, N = n_betas, n_betas + K * NXB
+
+        def split(z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            return z[:k], z[k:].reshape(K, NXB)
+
+        def cost(zb: torch.Tensor) -> torch.Tensor:
+            b, x = split(zb[0])
+            r = (body_markers(_shaped_with(base, model, b), placement, x) - obs) * w
+            return ((r * r).sum() + (terms(x)[0] ** 2).sum() + ((b / shape_sigma) ** 2).sum())[None]
+
+        def system(zb: torch.Tensor):
+            b, x = split(zb[0])
+            sh = _shaped_with(base, model, b)
+            m, dm, _ = mosh.markers_with_jacobian(sh, placement, x)
+            r = ((m - obs) * w).reshape(K, M * 3)
+            Jx = (dm * w[..., None]).reshape(K, M * 3, NXB)
+            Jb = torch.func.jacfwd(lambda bb: body_markers(_shaped_with(base, model, bb), placement, x))(b)  # (K, M, 3, k)
+            Jb = (Jb * w[..., None]).reshape(K, M * 3, k)
+            rp, Jp = terms(x)  # (K, P), (K, P, 69)
+            H = torch.zeros(N, N, dtype=torch.float64)
+            H[:k, :k] = torch.einsum("kri,krj->ij", Jb, Jb) + torch.eye(k, dtype=torch.float64) / shape_sigma**2
+            H[k:, k:] = torch.block_diag(*(Jx.transpose(1, 2) @ Jx + Jp.transpose(1, 2) @ Jp))
+            Hbx = torch.einsum("kri,krn->ikn", Jb, Jx).reshape(k, K * NXB)
+            H[:k, k:], H[k:, :k] = Hbx, Hbx.T
+            g = torch.cat([torch.einsum("kri,kr->i", Jb, r) + b / shape_sigma**2,
+                           (torch.einsum("krn,kr->kn", Jx, r) + torch.einsum("kpn,kp->kn", Jp, rp)).reshape(-1)])
+            c = (r * r).sum() + (rp * rp).sum() + ((b / shape_sigma) ** 2).sum()
+            return c[None], g[None], H[None]
+
+        z = torch.cat([torch.zeros(k, dtype=torch.float64), torch.as_tensor(np.asarray(poses, np.float64)).reshape(-1)])[None]
+        z = mosh._lm(system, cost, z, iterations)[0]
+    b, x = split(z)
+    return b.numpy().copy(), x.numpy().copy()
+
+
+def estimate_body_shape(model: BodyModel, points, init: mosh.Placement, *, n_frames: int = STAGE_I_FRAMES, seed: int = 0,
+                        rounds: int = SHAPE_ROUNDS, **stage_i) -> tuple[np.ndarray, mosh.PlacementFit]:
+    """Stage I for a body without a template: the shape and the latent placement, alternately.
+
+    points: (T, M, 3) float metres, NaN missing; init: the starting placement
+    on the mean shape (its faces, barycentric weights and offsets are reused on
+    every shape); n_frames, seed and ``stage_i`` go to :func:`fit_body_placement`.
+    The first estimate (:func:`fit_body_shape`) holds the markers at ``init``,
+    posed by stage II on the mean shape in stage I's frames; each later round
+    runs stage I on the shape so far and re-estimates the shape at its
+    placement; stage I on the last shape is the result. Not the hands' order
+    (stage I first): on the mean shape stage I slides the markers until they
+    absorb the shape difference, leaving the estimate little to see (a
+    synthetic body: rest-vertex error 11.9 mm at the mean shape, 11.7 from that
+    placement, 7.1 from the start's, 6.8 after one more round). Returns (betas
+    (10,) float64, the last stage I's :class:`~grabdata.fit.mosh.PlacementFit`).
+    """
+    obs_all = mosh._check_points(points, len(init.face))
+    frames = mosh.pick_frames(np.isfinite(obs_all).all(-1), n_frames, seed)  # stage I's own frames
+    with torch_fixed():
+        x = fit_body_frames(ShapedBody(model, np.zeros(10)), init, obs_all[frames], chunk=len(frames), first_iterations=20)[0]
+    betas, _ = fit_body_shape(model, init, obs_all[frames], x)
+    for _ in range(max(int(rounds), 1) - 1):
+        fit = fit_body_placement(ShapedBody(model, betas), obs_all, init, n_frames=n_frames, seed=seed, **stage_i)
+        betas, _ = fit_body_shape(model, fit.placement, obs_all[fit.frames], fit.poses)
+    return betas, fit_body_placement(ShapedBody(model, betas), obs_all, init, n_frames=n_frames, seed=seed, **stage_i)
