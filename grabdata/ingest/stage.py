@@ -81,13 +81,18 @@ def run_ingest(unit: WorkUnit, staging: Path, params: Mapping[str, Any]) -> tupl
     ident = unit.payload["identity"]
     rec = read_c3d(path)
     seq = ident.sequence
-    outputs: list[tuple[str, str, str]] = []  # (relative path, table, schema tag)
+    outputs: list[Artifact] = []
+
+    def artifact(rel: str, table: str, tag: str) -> Artifact:
+        # hashed by the thread that wrote it, while the other one still writes
+        f = staging / rel
+        return Artifact(path=rel, table=table, schema=tag, hash=hash_file(f), size=f.stat().st_size, stage="ingest", unit=seq)
 
     def table_out(name: str, table) -> None:
         s = schema.load(name)
         rel = f"{partition_dir(name, ident)}/{seq}.parquet"
         parquet.write_table(table, staging / rel, s)
-        outputs.append((rel, name, s.tag))
+        outputs.append(artifact(rel, name, s.tag))
 
     def write_tables() -> None:
         table_out("sequences", sequence_row(rec, ident, source=path.name, source_hash=unit.inputs["c3d"]))
@@ -110,14 +115,11 @@ def run_ingest(unit: WorkUnit, staging: Path, params: Mapping[str, Any]) -> tupl
                     sequence_metadata=_sequence_metadata(rec, ident), compression=params.get("mcap_compression", MCAP_COMPRESSION),
                     crc=bool(params.get("mcap_crc", MCAP_CRC)),
                 )
-                outputs.append((rel, "markers", schema.load("markers").tag))
+                outputs.append(artifact(rel, "markers", schema.load("markers").tag))
         finally:
             tables.result()
 
-    artifacts = [
-        Artifact(path=rel, table=table, schema=tag, hash=hash_file(staging / rel), size=(staging / rel).stat().st_size, stage="ingest", unit=seq)
-        for rel, table, tag in outputs
-    ]
+    artifacts = sorted(outputs, key=lambda a: a.path)  # the same order whichever thread finished first
     notes = [f"renamed label {a!r} → {b!r}" for a, b in rec.renamed] + list(rec.warnings)
     return artifacts, notes
 

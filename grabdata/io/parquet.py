@@ -19,31 +19,70 @@ from grabdata import schema as schemas
 from grabdata.errors import SchemaError
 from grabdata.io.atomic import atomic_path
 
-__all__ = ["write_table", "read_table", "read_schema_tag", "PARQUET_OPTIONS"]
+__all__ = ["write_table", "read_table", "read_schema_tag", "leaf_paths", "PARQUET_OPTIONS"]
 
 # One set of writer options for every file, so that the same table always gives the
-# same bytes: zstd level 1 (most of level 3's ratio at a fraction of its cost on
-# float data), row groups of 1 Mi rows.
+# same bytes: zstd level 1 (most of level 3's ratio at a fraction of its cost),
+# row groups of 1 Mi rows. float32 columns are overridden per column below.
 PARQUET_OPTIONS = dict(compression="zstd", compression_level=1, row_group_size=1 << 20)
+# float32 measurements (marker coordinates, residuals, distances): their mantissas are
+# noise, so zstd finds little to squeeze in plain pages; split into byte streams
+# (BYTE_STREAM_SPLIT) their sign/exponent bytes compress, and lz4 does that at ~¾ of
+# zstd-1's CPU for smaller files (a 100-marker, 60,000-frame smooth trajectory: 16.4 MB
+# a coordinate against zstd-1's 22.0; see tools/bench/ingest.py).
+FLOAT32_CODEC = "lz4"
 
 
 def _column_options(schema: schemas.Schema) -> dict:
     """Per-column writer options derived from the schema.
 
     Dictionary pages only for ``dictionary<...>`` fields (trying them on float
-    columns costs more than it saves); min/max statistics for every column but
-    float32 measurements, whose ranges rarely let a reader skip a row group.
+    columns costs more than it saves). min/max statistics for the other
+    columns but float32 measurements: a dictionary column holds one or a few
+    values per file (one sequence, one object) or all of them in every row
+    group (marker labels), so its ranges skip nothing, and computing them was
+    a fifth of a markers file's write time; float32 ranges rarely let a reader
+    skip a row group either. float32 columns: BYTE_STREAM_SPLIT + lz4.
     """
     dictionary = [f.name for f in schema.fields if f.type.startswith("dictionary")]
-    stats = [f.name for f in schema.fields if f.type != "float32"]
-    return dict(use_dictionary=dictionary, write_statistics=stats)
+    floats = [f.name for f in schema.fields if f.type == "float32"]
+    stats = [f.name for f in schema.fields if f.type != "float32" and not f.type.startswith("dictionary")]
+    return dict(use_dictionary=dictionary, write_statistics=stats, use_byte_stream_split=floats)
+
+
+def leaf_paths(arrow_schema: pa.Schema) -> dict[str, list[str]]:
+    """Field name → its Parquet leaf column paths (``"proprio"`` → ``["proprio.list.element"]``).
+
+    Per-column writer options are keyed by these paths; a name that matches no
+    path silently gets the writer's default (for ``compression``: none).
+    """
+    buf = pa.BufferOutputStream()
+    pq.write_table(arrow_schema.empty_table(), buf)
+    meta = pq.read_metadata(pa.BufferReader(buf.getvalue()))
+    out: dict[str, list[str]] = {name: [] for name in arrow_schema.names}
+    for i in range(meta.num_columns):
+        path = meta.schema.column(i).path
+        out[path.split(".", 1)[0]].append(path)
+    return out
+
+
+def _codecs(table: pa.Table, schema: schemas.Schema) -> dict:
+    """``compression`` and ``compression_level`` per leaf column: :data:`FLOAT32_CODEC` for float32 fields, zstd-1 for the rest."""
+    floats = {f.name for f in schema.fields if f.type == "float32"}
+    base = dict(row_group_size=PARQUET_OPTIONS["row_group_size"])
+    if not floats:
+        return dict(base, compression=PARQUET_OPTIONS["compression"], compression_level=PARQUET_OPTIONS["compression_level"])
+    paths = leaf_paths(table.schema)
+    codec = {p: FLOAT32_CODEC if n in floats else PARQUET_OPTIONS["compression"] for n, ps in paths.items() for p in ps}
+    level = {p: PARQUET_OPTIONS["compression_level"] for p, c in codec.items() if c == PARQUET_OPTIONS["compression"]}
+    return dict(base, compression=codec, compression_level=level)
 
 
 def write_table(table: pa.Table, path: str | os.PathLike[str], schema: schemas.Schema) -> None:
     """Validate ``table`` against ``schema`` (partition keys excluded) and write it atomically."""
     table = schema.validate(table, with_partition=False)
     with atomic_path(path) as tmp:
-        pq.write_table(table, tmp, **PARQUET_OPTIONS, **_column_options(schema))
+        pq.write_table(table, tmp, **_codecs(table, schema), **_column_options(schema))
 
 
 def read_schema_tag(path: str | os.PathLike[str]) -> tuple[str, str | None]:

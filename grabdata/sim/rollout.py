@@ -723,18 +723,6 @@ class RolloutWriter:
         }
 
 
-def _leaf_paths(arrow_schema: pa.Schema) -> dict[str, list[str]]:
-    """Field name → its Parquet leaf column paths (``"proprio"`` → ``["proprio.list.element"]``)."""
-    buf = pa.BufferOutputStream()
-    pq.write_table(arrow_schema.empty_table(), buf)
-    meta = pq.read_metadata(pa.BufferReader(buf.getvalue()))
-    out: dict[str, list[str]] = {name: [] for name in arrow_schema.names}
-    for i in range(meta.num_columns):
-        path = meta.schema.column(i).path
-        out[path.split(".", 1)[0]].append(path)
-    return out
-
-
 class _PartStream:
     """One table of one run, streamed into part files ``<table>/run=<run>/part-NNNNN.parquet`` in staging.
 
@@ -761,7 +749,7 @@ class _PartStream:
         # (no compression). PNG bytes are compressed already: a binary column is stored as
         # it is; a list<uint8> one (schema.py has no binary type yet) still needs zstd,
         # since Parquet stores each uint8 in a 4-byte INT32.
-        leaves = _leaf_paths(self._arrow)
+        leaves = parquet.leaf_paths(self._arrow)
         opts = parquet._column_options(schema)
         stored_raw = {f.name for f in self._arrow if f.name in IMAGE_COLUMNS and pa.types.is_binary(f.type)}
         codec, level = parquet.PARQUET_OPTIONS["compression"], parquet.PARQUET_OPTIONS["compression_level"]
