@@ -175,3 +175,21 @@ def test_staged_writes_defer_their_fsyncs_to_the_commit(tmp_path, monkeypatch):
         assert os.path.join(root, p).rstrip("/") in seen, (p, seen)
     assert any(p.endswith("manifest.json") or ".manifest.json.tmp" in p for p in seen)
     assert (tmp_path / "root/blobs/x=1/a.bin").read_bytes() == b"hello"
+
+
+def test_large_deferred_files_start_their_writeback_early(tmp_path, monkeypatch):
+    """A deferred write of WRITEBACK_BYTES or more starts its write-back (no wait) when complete; a small one does not."""
+    from grabdata.io import atomic
+
+    started: list[int] = []
+    monkeypatch.setattr(atomic, "WRITEBACK_BYTES", 1000)
+    real = atomic.start_writeback
+    monkeypatch.setattr(atomic, "start_writeback", lambda fd: (started.append(os.fstat(fd).st_size), real(fd)))
+    seen = _record_fsyncs(monkeypatch)
+    area = tmp_path / "staging"
+    with atomic.deferred_sync(area):
+        atomic.atomic_write_bytes(area / "big.bin", b"x" * 5000)
+        atomic.atomic_write_bytes(area / "small.bin", b"x" * 10)
+    assert started == [5000]
+    assert not any("big.bin" in p for p in seen)  # started, not waited for: the commit's fsync makes it durable
+    assert (area / "big.bin").stat().st_size == 5000

@@ -11,22 +11,32 @@ times a small file's whole ingest, and buys nothing: a crash before the commit
 discards the staging folder anyway. Inside :func:`deferred_sync` the atomic
 writes below that folder keep their temporary name and rename but skip the
 fsyncs; the store makes a whole batch durable at once (:func:`fsync_paths`)
-before the manifest names the files.
+before the manifest names the files. A deferred file of
+:data:`WRITEBACK_BYTES` or more has its write-back started as soon as it is
+complete (Linux ``sync_file_range``, which does not wait), so that the disk
+writes it while the stage computes its other outputs and the commit's fsync
+finds little left to do (a 100-marker, 60,000-frame ingest writes ~190 MB;
+at ~1.5 GB/s that is ~0.13 s of fsync).
 """
 
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import ctypes.util
 import os
+import sys
 import threading
 from collections.abc import Iterable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-__all__ = ["atomic_path", "atomic_write_bytes", "deferred_sync", "fsync_dir", "fsync_file", "fsync_paths", "temp_name"]
+__all__ = ["atomic_path", "atomic_write_bytes", "deferred_sync", "fsync_dir", "fsync_file", "fsync_paths", "start_writeback", "temp_name"]
 
 # Threads fsyncing a batch of files at once (fsync_paths).
 FSYNC_THREADS = 16
+# Deferred files at least this large start their write-back when complete (start_writeback).
+WRITEBACK_BYTES = 8 << 20
 
 # Folders (absolute, with a trailing separator) whose writes skip their fsyncs; see deferred_sync.
 _DEFERRED: dict[str, int] = {}
@@ -61,9 +71,42 @@ def _deferred(path: str | os.PathLike[str]) -> bool:
     return any(p.startswith(key) or os.path.join(p, "") == key for key in _DEFERRED)
 
 
+def _sync_file_range():
+    """libc's ``sync_file_range`` (Linux), or None."""
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        fn = libc.sync_file_range
+    except (OSError, AttributeError):
+        return None
+    fn.argtypes = (ctypes.c_int, ctypes.c_int64, ctypes.c_int64, ctypes.c_uint)
+    fn.restype = ctypes.c_int
+    return fn
+
+
+_SYNC_FILE_RANGE = _sync_file_range()
+_SYNC_FILE_RANGE_WRITE = 2  # start write-out of dirty pages, do not wait
+
+
+def start_writeback(fd: int) -> None:
+    """Start writing an open file's dirty pages to disk without waiting (Linux; elsewhere a no-op).
+
+    Durability still needs an fsync; this only lets the disk work while the
+    caller computes, so that the later fsync returns sooner. Files smaller than
+    :data:`WRITEBACK_BYTES` are left to the fsync alone (one more system call
+    would cost a small file more than it saves).
+    """
+    if _SYNC_FILE_RANGE is None or os.fstat(fd).st_size < WRITEBACK_BYTES:
+        return
+    _SYNC_FILE_RANGE(fd, 0, 0, _SYNC_FILE_RANGE_WRITE)  # a failure only means no head start
+
+
 def fsync_file(fh) -> None:
-    """fsync an open file (unless it lies below a :func:`deferred_sync` folder)."""
-    if not _deferred(fh.name):
+    """fsync an open file, or, below a :func:`deferred_sync` folder, only start its write-back."""
+    if _deferred(fh.name):
+        start_writeback(fh.fileno())
+    else:
         os.fsync(fh.fileno())
 
 
@@ -136,9 +179,10 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
     tmp = temp_name(path)
     try:
         yield tmp
-        if not _deferred(path):
+        deferred = _deferred(path)
+        if not deferred or tmp.stat().st_size >= WRITEBACK_BYTES:
             with open(tmp, "rb+") as fh:
-                os.fsync(fh.fileno())
+                (start_writeback if deferred else os.fsync)(fh.fileno())
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
