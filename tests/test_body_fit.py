@@ -78,7 +78,25 @@ def test_stage_i_moves_the_markers_towards_their_true_places(scene):
     assert np.median(err) < np.median(start) and len(fit.frames) == 12 and fit.poses.shape == (12, bf.NXB)
 
 
-def test_fit_hands_stage_writes_body_rows_where_body_markers_exist(scene, tmp_path):
+def test_body_shape_is_estimated_from_markers_when_there_is_no_template(body, scene):
+    """From the mean shape's marker set (S.8's 1-ring start) the estimate's rest mesh is nearer the truth's."""
+    ms, shaped, placement, x, points = scene
+    noisy = points + np.random.default_rng(2).normal(scale=0.001, size=points.shape)
+    mean = body_marker_set(np.zeros(10))
+    init = mosh.random_ring_placement(shaped.faces.numpy(), mean.vertex, mean.offset, np.random.default_rng(3))
+    betas, fit = bf.estimate_body_shape(body, noisy, init)
+    truth = shaped.v_shaped.numpy()
+    err_mean = np.linalg.norm(bf.ShapedBody(body, np.zeros(10)).v_shaped.numpy() - truth, axis=1).mean()
+    err_fit = np.linalg.norm(bf.ShapedBody(body, betas).v_shaped.numpy() - truth, axis=1).mean()
+    assert err_fit < 0.75 * err_mean, (err_fit, err_mean, betas)
+    # stage I on the estimated shape places the markers nearer their truth than on the mean shape
+    on_mean = bf.fit_body_placement(bf.ShapedBody(body, np.zeros(10)), noisy, init)
+    assert np.median(latent_marker_error(fit.rest, ms.rest)) < np.median(latent_marker_error(on_mean.rest, ms.rest))
+    again, fit2 = bf.estimate_body_shape(body, noisy, init)
+    assert again.tobytes() == betas.tobytes() and fit2.rest.tobytes() == fit.rest.tobytes()
+
+
+def test_fit_hands_stage_writes_body_rows_where_body_markers_exist(body, scene, tmp_path):
     from grabdata.io.c3d_writer import write_c3d
     from grabdata.pipeline.executors import LocalExecutor
     from grabdata.pipeline.runner import run_stage
@@ -93,9 +111,16 @@ def test_fit_hands_stage_writes_body_rows_where_body_markers_exist(scene, tmp_pa
     report = run_stage("fit_hands", store, {"init": "nominal"}, executor=LocalExecutor(1), progress=False)
     assert report.ran == ["s1_mug_lift_1"], report.failed
     notes = report.notes["s1_mug_lift_1"]
-    assert any("mean body shape" in n for n in notes) and any("right_hand: fewer than 3" in n for n in notes)
+    assert any("right_hand: fewer than 3" in n for n in notes)
+    note = [n for n in notes if n.startswith("body: no shape template")]
+    assert len(note) == 1 and "betas estimated from the markers" in note[0], notes
     bp = pd.read_parquet(tmp_path / "root" / "body_pose")
     assert set(bp["model"].astype(str)) == {"body"} and len(bp) == len(x)
+    betas = np.asarray(bp["betas"].iloc[0], np.float64)  # the estimate, as the note names it
+    assert note[0].endswith(" ".join(f"{b:+.2f}" for b in betas))
+    truth = shaped.v_shaped.numpy()
+    err = [np.linalg.norm(bf.ShapedBody(body, b).v_shaped.numpy() - truth, axis=1).mean() for b in (np.zeros(10), betas)]
+    assert err[1] < 0.75 * err[0], err
     assert {len(p) for p in bp["pose"]} == {153}
     mp = pd.read_parquet(tmp_path / "root" / "marker_placement")
     assert set(mp["model"].astype(str)) == {"body"} and len(mp) == len(ms.names)

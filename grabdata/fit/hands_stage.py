@@ -25,7 +25,8 @@ there are any.
 Parameters (the ``[fit_hands]`` table of a pipeline config):
 
 * ``betas_root``: a root whose ``body_pose`` holds each subject's betas (default: none);
-* ``estimate_shape``: without ``betas_root``, estimate the shape from the markers (default true) or use the mean shape (false);
+* ``estimate_shape``: without ``betas_root``, estimate the shape from the markers (default true; the body's by
+  :func:`grabdata.fit.body_fit.estimate_body_shape`) or use the mean shape (false);
 * ``seed``: stage I's frame picker and 1-ring start (default 0);
 * ``init``: ``"ring"`` (default, S.8's evaluation start) or ``"nominal"``;
 * ``stage_i_frames``: frames of each hand's stage I (default :data:`grabdata.fit.mosh.STAGE_I_FRAMES`; MoSh's is 12);
@@ -319,6 +320,10 @@ def _body_model():
 def _fit_body(m, unit, params, subject, seed, subject_markers, frame_fits, notes):
     """The body's stage I (cached per subject) and stage II, when the sequence has its markers.
 
+    Without ``betas_root`` (and unless ``estimate_shape`` is false) stage I
+    estimates the body's shape too (:func:`grabdata.fit.body_fit.estimate_body_shape`)
+    and the unit notes the betas.
+
     Returns (FrameFit with pose = 63 body + 45 left + 45 right hand values (the hand
     fits' poses, zeros where a hand was not fitted), (names, PlacementFit, vertex (M,)),
     the subject's labels outside the body set) or None.
@@ -332,11 +337,10 @@ def _fit_body(m, unit, params, subject, seed, subject_markers, frame_fits, notes
     if sum(c >= 0 for c in cols) < body_fit.MIN_BODY_MARKERS:
         return None
     betas = _betas(params, subject, "body") if params.get("betas_root") else np.zeros(10)
+    estimate = not params.get("betas_root") and bool(params.get("estimate_shape", True))
     nominal = body_marker_set(betas)
-    if not params.get("betas_root"):
-        notes.append("body: no shape template (fit_hands.betas_root); the mean body shape is used")
-    shaped = body_fit.ShapedBody(_body_model(), betas)
-    key = ("body", str(unit.payload["root"]), subject, unit.inputs["subject_markers"], seed, n_frames, betas.tobytes())
+    key = ("body", str(unit.payload["root"]), subject, unit.inputs["subject_markers"], seed, n_frames,
+           params.get("init", "ring"), betas.tobytes(), estimate)
     cached = _STAGE_I.get(key)
     if cached is None:
         pooled = np.concatenate([_points(s, hand_columns(s.labels, subject, names)[0]) for s in subject_markers().values()])
@@ -344,10 +348,19 @@ def _fit_body(m, unit, params, subject, seed, subject_markers, frame_fits, notes
         if params.get("init", "ring") == "nominal":
             init = mosh.Placement(nominal.face, nominal.barycentric, nominal.offset)
         else:
-            init = mosh.random_ring_placement(shaped.faces.numpy(), nominal.vertex, nominal.offset, rng)
-        cached = (body_fit.fit_body_placement(shaped, pooled, init, n_frames=n_frames, seed=seed), betas)
-        _STAGE_I[key] = cached
-    pfit = cached[0]
+            init = mosh.random_ring_placement(_body_model().faces.numpy(), nominal.vertex, nominal.offset, rng)
+        if estimate:  # the shape too, from the mean shape's nominal set (body_fit.estimate_body_shape)
+            betas, pfit = body_fit.estimate_body_shape(_body_model(), pooled, init, n_frames=n_frames, seed=seed)
+        else:
+            pfit = body_fit.fit_body_placement(body_fit.ShapedBody(_body_model(), betas), pooled, init, n_frames=n_frames, seed=seed)
+        cached = _STAGE_I[key] = (pfit, betas)
+    pfit, betas = cached
+    if estimate:
+        notes.append("body: no shape template (fit_hands.betas_root); betas estimated from the markers: "
+                     + " ".join(f"{b:+.2f}" for b in betas))
+    elif not params.get("betas_root"):
+        notes.append("body: no shape template (fit_hands.betas_root) and estimate_shape = false; the mean body shape is used")
+    shaped = body_fit.ShapedBody(_body_model(), betas)
     x, rms, visible = body_fit.fit_body_frames(shaped, pfit.placement, _points(m, cols))
     T = len(x)
     hands = [frame_fits[f"{side}_hand"][0].hand_pose if f"{side}_hand" in frame_fits else np.zeros((T, 45)) for side in ("left", "right")]
@@ -358,7 +371,7 @@ def _fit_body(m, unit, params, subject, seed, subject_markers, frame_fits, notes
 FIT_HANDS = register(
     Stage(
         name="fit_hands",
-        version=2,
+        version=3,
         plan=plan_fit_hands,
         run=run_fit_hands,
         description="labelled hand markers → marker_placement (stage I, per subject) + body_pose (stage II, per frame)",

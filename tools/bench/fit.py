@@ -1,10 +1,11 @@
-"""Benchmark MoSh-style hand fitting on a synthetic capture under GRAB S.8's protocol, beside Table S.1.
+"""Benchmark MoSh-style hand and body fitting on a synthetic capture under GRAB S.8's protocol, beside Table S.1.
 
 Examples::
 
     python tools/bench/fit.py --json
     python tools/bench/fit.py --json --seconds 4 --seeds 0,1,2 --objects mug,apple
     python tools/bench/fit.py --json --frames 12        # S.8's 12 stage-I frames
+    python tools/bench/fit.py --json --no-body          # the hands only (skips the body capture)
 
 A synthetic session (1 subject; the capture adds S.8's 1 mm noise and drops
 up to 5 markers per frame, plus camera occlusion) is written to a temporary
@@ -18,6 +19,21 @@ placement. Prints one JSON object: stage I latent-marker error and stage II
 vertex-to-vertex error (mm: mean, std, median over markers / frames, all
 seeds and hands), stage II alone (the true placement, first seed), stage I seconds per hand, stage II frames/s per hand on one
 thread, and Table S.1's figures beside them.
+
+With ``--body`` (the default) a second capture of the same session with the
+whole body (``generate_session(body=True)``; the hands' figures come from the
+body-free one, so they do not move with the flag) gives the body's figures
+under ``"body"``, by the same protocol: stage I
+(:func:`grabdata.fit.body_fit.fit_body_placement`, ``[fit_hands]
+body_stage_i_frames`` frames, ring start, betas known, each seed) and stage II
+(:func:`grabdata.fit.body_fit.fit_body_frames`): latent-marker error and
+vertex-to-vertex error (mm; the body component's vertices, the skin the
+body markers ride; fingers come from the hand fits), stage I seconds and
+stage II frames/s on one thread. ``"body"."shape_estimate"`` (first seed):
+:func:`grabdata.fit.body_fit.estimate_body_shape` from the mean shape's
+marker set in a ring start, the mean rest-vertex distance of the estimated
+and of the mean shape to the true one (mm), its seconds, and stage I's
+latent-marker error on the estimated shape. The body adds ~1-2 minutes.
 """
 
 from __future__ import annotations
@@ -52,15 +68,92 @@ def _truth(truth: Path):
     return bp, mp
 
 
-def _pipeline_frames() -> int:
-    """Stage I's frame count in the pipeline's config (grab.toml's [fit_hands] stage_i_frames)."""
+def _pipeline_frames(key: str = "stage_i_frames", default: int = mosh.STAGE_I_FRAMES) -> int:
+    """Stage I's frame count in the pipeline's config (grab.toml's [fit_hands] ``key``)."""
     from grabdata.pipeline.runner import load_config
 
     cfg = load_config(Path(__file__).resolve().parents[2] / "grabdata" / "configs" / "grab.toml")
-    return int(cfg.get("fit_hands", {}).get("stage_i_frames", mosh.STAGE_I_FRAMES))
+    return int(cfg.get("fit_hands", {}).get(key, default))
 
 
-def bench(seconds: float, seeds: list[int], objects: list[str], intents: list[str], n_frames: int | None = None) -> dict:
+def bench_body(tmp: Path, seconds: float, seeds: list[int], objects: list[str], intents: list[str]) -> dict:
+    """The body's figures on a body capture of the same session (see the module docstring)."""
+    from grabdata.capture.body import body_marker_set
+    from grabdata.fit import body_fit as bf
+    from grabdata.fit.hands_stage import _body_model
+
+    n_frames = _pipeline_frames("body_stage_i_frames", bf.STAGE_I_FRAMES)
+    cap = generate_session(tmp / "cap_body", subjects=1, objects=objects, intents=intents, seconds=seconds, seed=0, progress=False, body=True)
+    store = Store(tmp / "root_body")
+    run_stage("ingest", store, {"sources": [str(cap.out / "s1")], "mcap": False}, executor=LocalExecutor(1), progress=False)
+    seqs = {s: load_markers(store.root, s) for s in sequence_ids(store.root)}
+    bp, mp = _truth(cap.truth)
+    rows = bp[bp["model"] == "body"]
+    betas = np.asarray(rows["betas"].iloc[0], np.float64)
+    truth_p = mp[(mp["model"] == "body") & (mp["subject"] == "s1")]
+    names = list(truth_p["marker"])
+    true_rest = np.stack(truth_p["rest"].to_numpy()).astype(np.float64)
+    model = _body_model()
+    shaped = bf.ShapedBody(model, betas)
+    keep = torch.from_numpy(np.flatnonzero((model.component == 0).numpy()))
+    pooled = np.concatenate([_points(m, hand_columns(m.labels, "s1", names)[0]) for m in seqs.values()])
+    truth_x = {}
+    for sid in seqs:
+        tr = rows[rows["sequence"] == sid].sort_values("frame")
+        truth_x[sid] = np.concatenate([np.stack(tr["global_orient"].to_numpy()), np.stack(tr["pose"].to_numpy())[:, :63],
+                                       np.stack(tr["transl"].to_numpy())], 1).astype(np.float64)
+    ref = mosh.Placement(truth_p["face"].to_numpy(np.int64), np.stack(truth_p["barycentric"].to_numpy()).astype(np.float64), truth_p["offset"].to_numpy(np.float64))
+    e1, e2, e2_true, t1, fps = [], [], [], [], []
+    for seed in seeds:
+        rng = np.random.default_rng(np.random.SeedSequence([seed, 2, 0x1A]))  # the pipeline's body stream
+        init = mosh.random_ring_placement(shaped.faces.numpy(), truth_p["vertex"].to_numpy(), truth_p["offset"].to_numpy(np.float64), rng)
+        t = time.perf_counter()
+        pfit = bf.fit_body_placement(shaped, pooled, init, n_frames=n_frames, seed=seed)
+        t1.append(time.perf_counter() - t)
+        e1.append(latent_marker_error(pfit.rest, true_rest))
+        frames, elapsed = 0, 0.0
+        for sid, m in seqs.items():
+            pts = _points(m, hand_columns(m.labels, "s1", names)[0])
+            t = time.perf_counter()
+            x, _, _ = bf.fit_body_frames(shaped, pfit.placement, pts)
+            elapsed += time.perf_counter() - t
+            frames += len(pts)
+            with torch.no_grad():
+                true_v = shaped.skin(torch.from_numpy(truth_x[sid]), keep).numpy()
+                e2.append(vertex_to_vertex(shaped.skin(torch.from_numpy(x), keep).numpy(), true_v))
+                if seed == seeds[0]:  # stage II alone: the true placement
+                    xr = bf.fit_body_frames(shaped, ref, pts)[0]
+                    e2_true.append(vertex_to_vertex(shaped.skin(torch.from_numpy(xr), keep).numpy(), true_v))
+        fps.append(frames / elapsed)
+    # the shape estimate (no template): from the mean shape's marker set, first seed
+    mean_set = body_marker_set(np.zeros(10))
+    assert list(mean_set.names) == names, "the capture's body marker set changed; update tools/bench/fit.py"
+    rng = np.random.default_rng(np.random.SeedSequence([seeds[0], 2, 0x1A]))
+    init = mosh.random_ring_placement(shaped.faces.numpy(), mean_set.vertex, mean_set.offset, rng)
+    t = time.perf_counter()
+    est, efit = bf.estimate_body_shape(model, pooled, init, n_frames=n_frames, seed=seeds[0])
+    t_est = time.perf_counter() - t
+    v_true = shaped.v_shaped.numpy()
+
+    def rest_err(b):
+        return float(1000 * np.linalg.norm(bf.ShapedBody(model, b).v_shaped.numpy() - v_true, axis=1).mean())
+
+    return {
+        "stage_i_mm": summary(np.concatenate(e1)),
+        "stage_ii_mm": summary(np.concatenate(e2)),
+        "stage_ii_mm_true_placement": summary(np.concatenate(e2_true)),
+        "stage_i_seconds": float(np.median(t1)),
+        "stage_ii_frames_per_second": float(np.median(fps)),
+        "shape_estimate": {"rest_vertex_mm_estimated": rest_err(est), "rest_vertex_mm_mean_shape": rest_err(np.zeros(10)),
+                           "betas_true": betas.round(3).tolist(), "betas_estimated": est.round(3).tolist(), "seconds": t_est,
+                           "stage_i_mm": summary(latent_marker_error(efit.rest, true_rest))},
+        "protocol": {"stage_i_frames": n_frames, "markers": len(names), "frames": int(sum(len(m.times) for m in seqs.values())),
+                     "vertices": "the body component's (stage II error)", "betas": "known (the truth's), except shape_estimate"},
+    }
+
+
+def bench(seconds: float, seeds: list[int], objects: list[str], intents: list[str], n_frames: int | None = None,
+          body: bool = True) -> dict:
     n_frames = _pipeline_frames() if n_frames is None else n_frames
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
@@ -106,7 +199,7 @@ def bench(seconds: float, seeds: list[int], objects: list[str], intents: list[st
                             ref_v = shaped.skin(torch.from_numpy(mosh.fit_frames(shaped, ref, pts, names=names).x)).numpy()
                         e2_true.append(vertex_to_vertex(ref_v, true_v))
                 fps.append(frames / elapsed)
-        return {
+        out = {
             "stage_i_mm": summary(np.concatenate(e1)),
             "stage_ii_mm": summary(np.concatenate(e2)),
             "stage_ii_mm_true_placement": summary(np.concatenate(e2_true)),
@@ -119,6 +212,9 @@ def bench(seconds: float, seeds: list[int], objects: list[str], intents: list[st
             "torch_threads": 1,
             "machine": platform.processor() or platform.machine(),
         }
+        if body:
+            out["body"] = bench_body(tmp, seconds, seeds, objects, intents)
+        return out
 
 
 def main() -> None:
@@ -129,8 +225,9 @@ def main() -> None:
     ap.add_argument("--objects", default="mug")
     ap.add_argument("--intents", default="lift")
     ap.add_argument("--frames", type=int, default=None, help="stage-I frames (default: grab.toml's [fit_hands] stage_i_frames)")
+    ap.add_argument("--body", action=argparse.BooleanOptionalAction, default=True, help="also benchmark the whole body (a second capture; default on)")
     args = ap.parse_args()
-    r = bench(args.seconds, [int(s) for s in args.seeds.split(",")], args.objects.split(","), args.intents.split(","), args.frames)
+    r = bench(args.seconds, [int(s) for s in args.seeds.split(",")], args.objects.split(","), args.intents.split(","), args.frames, args.body)
     if args.json:
         print(json.dumps(r, indent=2))
         return
@@ -138,6 +235,12 @@ def main() -> None:
     for name, s1, s2 in (("grabdata", r["stage_i_mm"], r["stage_ii_mm"]), ("S.1 adapted", a["stage_i"], a["stage_ii"]), ("S.1 vanilla", v["stage_i"], v["stage_ii"])):
         print(f"{name:<12} stage I {s1['mean']:.2f} ± {s1['std']:.2f} (median {s1['median']:.2f})   stage II {s2['mean']:.2f} ± {s2['std']:.2f} (median {s2['median']:.2f}) mm")
     print(f"stage I {r['stage_i_seconds_per_hand']:.1f} s per hand; stage II {r['stage_ii_frames_per_second']:.0f} frames/s per hand (1 thread)")
+    if "body" in r:
+        b = r["body"]
+        s1, s2, e = b["stage_i_mm"], b["stage_ii_mm"], b["shape_estimate"]
+        print(f"body         stage I {s1['mean']:.2f} ± {s1['std']:.2f} (median {s1['median']:.2f})   stage II {s2['mean']:.2f} ± {s2['std']:.2f} (median {s2['median']:.2f}) mm; "
+              f"stage I {b['stage_i_seconds']:.1f} s, stage II {b['stage_ii_frames_per_second']:.0f} frames/s (1 thread)")
+        print(f"body shape estimate: rest vertices {e['rest_vertex_mm_estimated']:.1f} mm from the truth (mean shape {e['rest_vertex_mm_mean_shape']:.1f} mm)")
 
 
 if __name__ == "__main__":
