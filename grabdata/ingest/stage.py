@@ -16,7 +16,6 @@ Parameters (``[ingest]`` in a pipeline TOML, or the ``grabdata ingest`` flags):
 from __future__ import annotations
 
 from collections.abc import Mapping
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -31,6 +30,7 @@ from grabdata.io.c3d import read_c3d
 from grabdata.io.mcap import write_markers_mcap
 from grabdata.pipeline.stage import Stage, WorkUnit, register
 from grabdata.store import Artifact, Store, hash_file
+from grabdata.threads import shared_pool
 
 __all__ = ["INGEST", "find_c3d_files", "plan_ingest"]
 
@@ -103,21 +103,20 @@ def run_ingest(unit: WorkUnit, staging: Path, params: Mapping[str, Any]) -> tupl
 
     # Parquet encoding releases the GIL: write the tables in a thread while this
     # thread writes the MCAP, so the two overlap on a multi-core machine.
-    with ThreadPoolExecutor(max_workers=1) as pool:
-        tables = pool.submit(write_tables)
-        try:
-            if params.get("mcap", True):
-                rel = f"mcap/{seq}.mcap"
-                (staging / rel).parent.mkdir(parents=True, exist_ok=True)
-                times = np.arange(rec.n_frames, dtype=np.float64) / rec.rate
-                write_markers_mcap(
-                    staging / rel, times, rec.points, rec.labels, rec.residuals,
-                    sequence_metadata=_sequence_metadata(rec, ident), compression=params.get("mcap_compression", MCAP_COMPRESSION),
-                    crc=bool(params.get("mcap_crc", MCAP_CRC)),
-                )
-                outputs.append(artifact(rel, "markers", schema.load("markers").tag))
-        finally:
-            tables.result()
+    tables = shared_pool("ingest-tables", 1).submit(write_tables)
+    try:
+        if params.get("mcap", True):
+            rel = f"mcap/{seq}.mcap"
+            (staging / rel).parent.mkdir(parents=True, exist_ok=True)
+            times = np.arange(rec.n_frames, dtype=np.float64) / rec.rate
+            write_markers_mcap(
+                staging / rel, times, rec.points, rec.labels, rec.residuals,
+                sequence_metadata=_sequence_metadata(rec, ident), compression=params.get("mcap_compression", MCAP_COMPRESSION),
+                crc=bool(params.get("mcap_crc", MCAP_CRC)),
+            )
+            outputs.append(artifact(rel, "markers", schema.load("markers").tag))
+    finally:
+        tables.result()
 
     artifacts = sorted(outputs, key=lambda a: a.path)  # the same order whichever thread finished first
     notes = [f"renamed label {a!r} → {b!r}" for a, b in rec.renamed] + list(rec.warnings)
