@@ -122,21 +122,23 @@ def fsync_paths(paths: Iterable[str | os.PathLike[str]]) -> None:
     if not unique:
         return
 
-    def one(p: str) -> None:
-        fd = os.open(p, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        except OSError:
-            if not os.path.isdir(p):  # some file systems refuse fsync on folders: harmless there
-                raise
-        finally:
-            os.close(fd)
-
     if len(unique) == 1:
-        one(unique[0])
+        _fsync_path(unique[0])
         return
     with ThreadPoolExecutor(min(FSYNC_THREADS, len(unique)), thread_name_prefix="grabdata-fsync") as pool:
-        list(pool.map(one, unique))
+        list(pool.map(_fsync_path, unique))
+
+
+def _fsync_path(p: str | os.PathLike[str]) -> None:
+    """Open and fsync a file or folder; a folder whose file system refuses fsync is fine (nothing to flush there)."""
+    fd = os.open(p, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    except OSError:
+        if not os.path.isdir(p):
+            raise
+    finally:
+        os.close(fd)
 
 
 def temp_name(path: Path) -> Path:
@@ -148,16 +150,8 @@ def fsync_dir(folder: Path) -> None:
     """Flush a directory entry (a rename) to disk; a no-op where unsupported or deferred."""
     if _deferred(folder):
         return
-    try:
-        fd = os.open(folder, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
+    with contextlib.suppress(OSError):  # a folder that cannot be opened (Windows) has nothing to flush
+        _fsync_path(folder)
 
 
 @contextlib.contextmanager
