@@ -32,23 +32,6 @@ __all__ = ["grid_values"]
 _MASKS: "weakref.WeakKeyDictionary[_sdf.ObjectSDF, list[np.ndarray]]" = weakref.WeakKeyDictionary()
 
 
-def _complete_cells(lv) -> np.ndarray:
-    """(C, 3) int64 lower corners of the cells of level ``lv`` whose eight corners are all stored."""
-    nx, ny, nz = lv.shape
-    keys = lv.keys
-    i = np.stack([keys % nx, (keys // nx) % ny, keys // (nx * ny)], axis=1)
-    corner = i[(i[:, 0] < nx - 1) & (i[:, 1] < ny - 1) & (i[:, 2] < nz - 1)]
-    ok = np.ones(len(corner), dtype=bool)
-    for dx in (0, 1):
-        for dy in (0, 1):
-            for dz in (0, 1):
-                c = corner + (dx, dy, dz)
-                k = c[:, 0] + nx * (c[:, 1] + ny * c[:, 2])
-                pos = np.clip(np.searchsorted(keys, k), 0, len(keys) - 1)
-                ok &= keys[pos] == k
-    return corner[ok]
-
-
 def _level_masks(sdf: _sdf.ObjectSDF) -> list[np.ndarray]:
     """Per fine level: (cx, cy, cz) bool over the coarse cells, True where the cell or a neighbour holds a
     complete cell of that level."""
@@ -60,7 +43,7 @@ def _level_masks(sdf: _sdf.ObjectSDF) -> list[np.ndarray]:
         for lv in sdf.levels[1:]:
             r = int(round(top.spacing / lv.spacing))
             m = np.zeros(cells, dtype=bool)
-            c = _complete_cells(lv) // r
+            c = _sdf.complete_cells(lv)[0] // r
             m[c[:, 0], c[:, 1], c[:, 2]] = True
             masks.append(ndimage.binary_dilation(m, structure=np.ones((3, 3, 3), dtype=bool)))
         _MASKS[sdf] = masks

@@ -640,30 +640,39 @@ def _signed(ix: _MeshIndex, p: np.ndarray) -> np.ndarray:
     return signed_distance(ix.vertices, ix.faces, p, exact_within=GRID_EXACT_WITHIN)
 
 
-def _band_candidates(parent: _Level, shape: tuple[int, int, int], h: float, band: float) -> np.ndarray:
-    """Sorted ids of the fine nodes in every parent cell that may hold a point
-    within ``band + h sqrt(3)`` of the surface (distance is 1-Lipschitz, so a
-    cell whose corners are all farther than that plus its diagonal is skipped)."""
-    H = parent.spacing
-    r = int(round(H / h))
-    pnx, pny, pnz = parent.shape
-    # the parent's stored cells: lower corners whose 8 corners are all stored
-    idx = _unravel(parent.keys, parent.shape).astype(np.int64)
-    lower = (idx[:, 0] < pnx - 1) & (idx[:, 1] < pny - 1) & (idx[:, 2] < pnz - 1)
-    corner = idx[lower]
-    stored = parent.keys
+def complete_cells(level: _Level) -> tuple[np.ndarray, np.ndarray]:
+    """The level's stored cells: (C, 3) int64 lower corners of the cells whose
+    eight corners are all stored, and (C,) float64 the smallest ``|value|`` at
+    their corners (the cell's distance to the surface is at least that minus
+    its diagonal)."""
+    nx, ny, nz = level.shape
+    stored = level.keys
+    idx = _unravel(stored, level.shape).astype(np.int64)
+    corner = idx[(idx[:, 0] < nx - 1) & (idx[:, 1] < ny - 1) & (idx[:, 2] < nz - 1)]
     dmin = np.full(len(corner), np.inf)
     complete = np.ones(len(corner), dtype=bool)
     for dx in (0, 1):
         for dy in (0, 1):
             for dz in (0, 1):
                 c = corner + (dx, dy, dz)
-                k = c[:, 0] + pnx * (c[:, 1] + pny * c[:, 2])
+                k = c[:, 0] + nx * (c[:, 1] + ny * c[:, 2])
                 pos = np.clip(np.searchsorted(stored, k), 0, len(stored) - 1)
                 hit = stored[pos] == k
                 complete &= hit
-                dmin = np.minimum(dmin, np.where(hit, np.abs(parent.values[pos]), np.inf))
-    need = complete & (dmin <= band + h * math.sqrt(3) + H * math.sqrt(3))
+                dmin = np.minimum(dmin, np.where(hit, np.abs(level.values[pos]), np.inf))
+    return corner[complete], dmin[complete]
+
+
+def _band_candidates(parent: _Level, shape: tuple[int, int, int], h: float, band: float) -> np.ndarray:
+    """Sorted ids of the fine nodes in every parent cell that may hold a point
+    within ``band + h sqrt(3)`` of the surface (distance is 1-Lipschitz, so a
+    cell whose corners are all farther than that plus its diagonal is skipped)."""
+    H = parent.spacing
+    r = int(round(H / h))
+    pnx, pny, _ = parent.shape
+    stored = parent.keys
+    corner, dmin = complete_cells(parent)
+    need = dmin <= band + h * math.sqrt(3) + H * math.sqrt(3)
     cells = corner[need]
     off = np.stack(np.meshgrid(*(np.arange(r + 1),) * 3, indexing="ij"), axis=-1).reshape(-1, 3)
     fine = (cells[:, None] * r + off[None]).reshape(-1, 3)
