@@ -14,6 +14,7 @@ from hypothesis import strategies as st
 
 from grabdata.io.c3d import UNIT_TO_METRES, C3DError, read_c3d
 from grabdata.io.c3d_writer import PROCESSORS, STORAGES, write_c3d
+from test_c3d_params import assert_params_match_pyc3d
 
 # Agreement with py-c3d on coordinates, in metres.
 COORD_TOL_M = 1e-6
@@ -39,7 +40,11 @@ def pyc3d_read(path):
 
 
 def assert_matches_pyc3d(path, rec):
-    """Coordinates within 1e-6 m, identical missing masks, same residuals and camera masks."""
+    """Coordinates within 1e-6 m, identical missing masks, same residuals and camera masks.
+
+    Also: the header and every parameter parse as py-c3d parses them.
+    """
+    assert_params_match_pyc3d(path)
     ref, analog, _ = pyc3d_read(path)
     factor = UNIT_TO_METRES[rec.units.strip().lower()]
     ref_valid = ref[..., 3] >= 0

@@ -98,6 +98,7 @@ def bench_case(name: str, paths, frames_total: int, repeats: int, skip_ezc3d: bo
         reps = 1 if key == "pyc3d" else repeats
         seconds = best_time(fn, paths, reps)
         out[f"{key}_s"] = round(seconds, 5)
+        out[f"{key}_ms_per_file"] = round(seconds / len(paths) * 1e3, 4)
         out[f"{key}_frames_per_s"] = round(frames_total / seconds, 1)
     g = out["grabdata_frames_per_s"]
     out["ratio_vs_pyc3d"] = round(g / out["pyc3d_frames_per_s"], 2)
