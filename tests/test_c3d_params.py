@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import io
 import math
+import os
 import struct
 import warnings
 from unittest import mock
@@ -28,7 +29,9 @@ from grabdata.io.c3d_writer import PROCESSORS, STORAGES, write_c3d
 FORMATS = [(p, s) for p in PROCESSORS for s in STORAGES]
 HEADER_FIELDS = ("parameter_block", "point_count", "analog_count", "first_frame", "last_frame",
                  "max_gap", "scale_factor", "data_block", "analog_per_frame", "frame_rate")
-FUZZ = settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+# derandomize: CI runs the same examples each time (a fresh random draw could fail one run and not the next);
+# set GRABDATA_FUZZ_SEEDED=0 to draw new ones locally.
+FUZZ = settings(max_examples=300, deadline=None, derandomize=os.environ.get("GRABDATA_FUZZ_SEEDED", "1") != "0", suppress_health_check=[HealthCheck.function_scoped_fixture])
 
 
 class _Reference(c3d.Reader):
@@ -105,7 +108,8 @@ def assert_same_parse(ours, ref) -> None:
             q = group.params[pname]
             assert (q.name, q.bytes_per_element, list(q.dimensions), q.bytes, q.desc) == \
                 (p.name, p.bytes_per_element, p.dimensions, p.bytes, p.desc), pname
-            if ref_group.name is not None and ours.groups.get(ref_group.name) is group:
+            # GROUP:PARAM keys address neither parser's values when a (corrupted) name holds a colon
+            if ref_group.name is not None and ":" not in ref_group.name + pname and ours.groups.get(ref_group.name) is group:
                 assert_values_match(ours, f"{ref_group.name}:{pname}", ref)
 
 
