@@ -16,16 +16,24 @@ def _chunks(path):
     return {rg.column(i).path_in_schema: rg.column(i) for i in range(rg.num_columns)}
 
 
+def test_ingest_writes_every_column_with_one_codec(tmp_path):
+    session(tmp_path / "c3d", n_frames=40)
+    ingest(tmp_path / "root", [tmp_path / "c3d"], parquet_codec="lz4")
+    for table in ("markers", "sequences"):
+        path = next((tmp_path / "root" / table).rglob("*.parquet"))
+        assert all(c.compression.startswith("LZ4") for c in _chunks(path).values()), table
+
+
 def test_markers_columns_are_all_compressed_with_float_columns_split(tmp_path):
     session(tmp_path / "c3d", n_frames=40)
-    ingest(tmp_path / "root", [tmp_path / "c3d"])
+    ingest(tmp_path / "root", [tmp_path / "c3d"], parquet_codec="")
     path = next((tmp_path / "root" / "markers").rglob("*.parquet"))
     chunks = _chunks(path)
     assert set(chunks) == {f.name for f in schema.load("markers").fields}
     for name, c in chunks.items():
         assert c.compression != "UNCOMPRESSED", name
         if name in ("x", "y", "z", "residual"):
-            assert c.compression == parquet.FLOAT32_CODEC.upper() and "BYTE_STREAM_SPLIT" in c.encodings, (name, c.encodings)
+            assert c.compression.startswith(parquet.FLOAT32_CODEC.upper()) and "BYTE_STREAM_SPLIT" in c.encodings, (name, c.encodings)
             assert not c.is_stats_set, name
         elif name in ("sequence", "model", "marker"):
             assert "RLE_DICTIONARY" in c.encodings and not c.is_stats_set, name

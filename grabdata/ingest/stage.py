@@ -11,6 +11,10 @@ Parameters (``[ingest]`` in a pipeline TOML, or the ``grabdata ingest`` flags):
              (~20 % smaller, ~2x the write time)
 ``mcap_crc`` chunk CRC-32s in the MCAP (default false: the manifest's BLAKE3
              already covers every byte; CRCs cost ~0.1 s per 100 MB)
+``parquet_codec``  one Parquet codec for every column of the tables ingest writes
+             (default "lz4": ~15 % less write time than the per-column zstd/lz4
+             default of :mod:`grabdata.io.parquet` for ~1 % more bytes on markers;
+             "" for that default)
 """
 
 from __future__ import annotations
@@ -37,6 +41,7 @@ __all__ = ["INGEST", "find_c3d_files", "plan_ingest"]
 C3D_SUFFIXES = (".c3d",)
 MCAP_COMPRESSION = ""  # see the module docstring
 MCAP_CRC = False
+PARQUET_CODEC = "lz4"
 
 
 def find_c3d_files(sources: list[str | Path]) -> list[Path]:
@@ -91,7 +96,7 @@ def run_ingest(unit: WorkUnit, staging: Path, params: Mapping[str, Any]) -> tupl
     def table_out(name: str, table) -> None:
         s = schema.load(name)
         rel = f"{partition_dir(name, ident)}/{seq}.parquet"
-        parquet.write_table(table, staging / rel, s)
+        parquet.write_table(table, staging / rel, s, codec=params.get("parquet_codec", PARQUET_CODEC) or None)
         outputs.append(artifact(rel, name, s.tag))
 
     def write_tables() -> None:

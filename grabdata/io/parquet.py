@@ -66,23 +66,36 @@ def leaf_paths(arrow_schema: pa.Schema) -> dict[str, list[str]]:
     return out
 
 
-def _codecs(table: pa.Table, schema: schemas.Schema) -> dict:
-    """``compression`` and ``compression_level`` per leaf column: :data:`FLOAT32_CODEC` for float32 fields, zstd-1 for the rest."""
-    floats = {f.name for f in schema.fields if f.type == "float32"}
+def _codecs(table: pa.Table, schema: schemas.Schema, codec: str | None = None) -> dict:
+    """``compression`` (and ``compression_level``) per leaf column.
+
+    By default :data:`FLOAT32_CODEC` for float32 fields and zstd-1 for the
+    rest; ``codec`` (e.g. "lz4") names one codec for every column instead.
+    """
     base = dict(row_group_size=PARQUET_OPTIONS["row_group_size"])
+    if codec is not None:
+        return dict(base, compression=codec)
+    floats = {f.name for f in schema.fields if f.type == "float32"}
     if not floats:
         return dict(base, compression=PARQUET_OPTIONS["compression"], compression_level=PARQUET_OPTIONS["compression_level"])
     paths = leaf_paths(table.schema)
-    codec = {p: FLOAT32_CODEC if n in floats else PARQUET_OPTIONS["compression"] for n, ps in paths.items() for p in ps}
-    level = {p: PARQUET_OPTIONS["compression_level"] for p, c in codec.items() if c == PARQUET_OPTIONS["compression"]}
-    return dict(base, compression=codec, compression_level=level)
+    codecs = {p: FLOAT32_CODEC if n in floats else PARQUET_OPTIONS["compression"] for n, ps in paths.items() for p in ps}
+    level = {p: PARQUET_OPTIONS["compression_level"] for p, c in codecs.items() if c == PARQUET_OPTIONS["compression"]}
+    return dict(base, compression=codecs, compression_level=level)
 
 
-def write_table(table: pa.Table, path: str | os.PathLike[str], schema: schemas.Schema) -> None:
-    """Validate ``table`` against ``schema`` (partition keys excluded) and write it atomically."""
+def write_table(table: pa.Table, path: str | os.PathLike[str], schema: schemas.Schema, *, codec: str | None = None) -> None:
+    """Validate ``table`` against ``schema`` (partition keys excluded) and write it atomically.
+
+    codec: None for the default per-column codecs (:func:`_codecs`), or one
+    codec for every column (ingest writes with "lz4": zstd sets up a context
+    per column, ~40 µs each, which was ~0.9 ms of a one-row ``sequences``
+    file, and its edge on a markers table's run-length-encoded integer and
+    label columns is ~1 % of the file).
+    """
     table = schema.validate(table, with_partition=False)
     with atomic_path(path) as tmp:
-        pq.write_table(table, tmp, **_codecs(table, schema), **_column_options(schema))
+        pq.write_table(table, tmp, **_codecs(table, schema, codec), **_column_options(schema))
 
 
 def read_schema_tag(path: str | os.PathLike[str]) -> tuple[str, str | None]:
