@@ -75,7 +75,65 @@ def test_stage_i_moves_the_markers_towards_their_true_places(scene):
     start = latent_marker_error(mosh.rest_markers(shaped, init), ms.rest)
     fit = bf.fit_body_placement(shaped, noisy, init, iterations=30)
     err = latent_marker_error(fit.rest, ms.rest)
-    assert np.median(err) < np.median(start) and len(fit.frames) == 12 and fit.poses.shape == (12, bf.NXB)
+    assert np.median(err) < np.median(start) and len(fit.frames) == bf.STAGE_I_FRAMES and fit.poses.shape == (bf.STAGE_I_FRAMES, bf.NXB)
+
+
+def test_stage_ii_from_a_ring_start_is_within_a_few_mm_of_the_truth(scene):
+    """Stage I from S.8's 1-ring start, then stage II, on noisy markers with 3 dropped per frame: the body's
+    priors (spine, toes, twists) and placement prior keep the mesh within 5 mm (the old T-pose-only prior: 6.0)."""
+    ms, shaped, placement, x, points = scene
+    noisy = points + np.random.default_rng(2).normal(scale=0.001, size=points.shape)
+    for t in range(len(noisy)):
+        noisy[t, np.random.default_rng(t).choice(len(ms.names), 3, replace=False)] = np.nan
+    init = mosh.random_ring_placement(shaped.faces.numpy(), ms.vertex, ms.offset, np.random.default_rng(3))
+    fit = bf.fit_body_placement(shaped, noisy, init)
+    xf, _, _ = bf.fit_body_frames(shaped, fit.placement, noisy)
+    with torch.no_grad():
+        err = vertex_to_vertex(shaped.skin(torch.from_numpy(xf)).numpy(), shaped.skin(torch.from_numpy(x)).numpy())
+    assert err.mean() < 5.0, err.mean()
+    assert latent_marker_error(fit.rest, ms.rest).mean() < latent_marker_error(mosh.rest_markers(shaped, init), ms.rest).mean()
+
+
+def test_default_prior_is_tighter_on_the_spine_and_toes():
+    from grabdata.models.body import JOINT_NAMES
+
+    s = bf.default_prior_sigma().reshape(21, 3)
+    for name, v in bf.JOINT_PRIOR_SIGMA.items():
+        assert (s[JOINT_NAMES.index(name) - 1] == v).all()
+    assert (s[JOINT_NAMES.index("left_shoulder") - 1] == bf.BODY_PRIOR_SIGMA).all()
+    with pytest.raises(ValueError, match="one value or 63"):
+        bf.body_pose_terms(bf.ShapedBody(BodyModel(dtype=torch.float64), BETAS), prior_sigma=np.ones(5))
+
+
+def test_wrists_from_hands_turn_the_body_hands_to_the_hand_fits(scene):
+    """The wrist rotation that puts each body hand at its hand fit's orientation, exactly; frames a hand fit did
+    not see and absent hands keep stage II's wrist."""
+    from grabdata.models.body import HAND_ROTATION, JOINT_NAMES
+    from grabdata.models.lbs import axis_angle_to_matrix
+
+    ms, shaped, placement, x, points = scene
+    T = len(x)
+
+    def world(v):
+        return mosh.world_joints(axis_angle_to_matrix(torch.from_numpy(v[:, :66]).reshape(T, 22, 3)), shaped.j_rest, bf._BP)[0].numpy()
+
+    lw, rw = JOINT_NAMES.index("left_wrist"), JOINT_NAMES.index("right_wrist")
+    Rg = world(x)
+    from scipy.spatial.transform import Rotation
+
+    hand = {s: Rotation.from_matrix(Rg[:, j] @ HAND_ROTATION).as_rotvec() for s, j in (("left", lw), ("right", rw))}
+    start = x.copy()
+    start[:, 3 * lw:3 * lw + 3] = 0.0
+    start[:, 3 * rw:3 * rw + 3] = 0.0
+    ok = np.ones(T, bool)
+    ok[5] = False
+    out, used = bf.wrists_from_hands(shaped, start, {"left": (hand["left"], ok)})
+    assert used[:, 0].sum() == T - 1 and not used[:, 1].any()
+    np.testing.assert_allclose(world(out)[ok, lw], Rg[ok, lw], atol=1e-10)
+    assert (out[5, 3 * lw:3 * lw + 3] == 0).all() and (out[:, 3 * rw:3 * rw + 3] == 0).all()
+    np.testing.assert_array_equal(np.delete(out, np.r_[3 * lw:3 * lw + 3], 1), np.delete(start, np.r_[3 * lw:3 * lw + 3], 1))
+    out2, _ = bf.wrists_from_hands(shaped, start, {"left": (hand["left"], ok), "right": (hand["right"], np.ones(T, bool))})
+    np.testing.assert_allclose(world(out2)[:, rw], Rg[:, rw], atol=1e-10)
 
 
 def test_body_shape_is_estimated_from_markers_when_there_is_no_template(body, scene):

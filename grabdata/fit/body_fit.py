@@ -11,15 +11,22 @@ capture's z-up world is folded into ``global_orient`` and ``transl``, as
 * Stage II (:func:`fit_body_frames`): batched Levenberg-Marquardt over chunks
   of frames, each warm-started from the last frame solved and, for the root,
   from a rigid fit of the torso markers; data term at 1 mm
-  (:data:`~grabdata.fit.mosh.MARKER_SIGMA`), a Gaussian prior of
-  :data:`BODY_PRIOR_SIGMA` on every body joint's rotation and a tracking term
-  (:data:`TRACK_SIGMA`) towards the last frame solved; Jacobians by
-  forward-mode autograd (analytic, :func:`grabdata.fit.mosh.skin_with_jacobian` on the body's tree).
+  (:data:`~grabdata.fit.mosh.MARKER_SIGMA`), a Gaussian prior about the rest
+  pose on every body joint's rotation (:data:`BODY_PRIOR_SIGMA`, tighter on
+  the spine, neck, head and toes: :data:`JOINT_PRIOR_SIGMA`), a prior on the
+  twist of the collars, hips, knees, ankles and spine about their bones
+  (:data:`TWIST_JOINTS`, :data:`STAGE_II_TWIST_SIGMA`) and a tracking term
+  (:data:`TRACK_SIGMA`) towards the last frame solved; Jacobians analytic
+  (:func:`grabdata.fit.mosh.skin_with_jacobian` on the body's tree). No body
+  marker sees the wrists: in the pipeline their rotations come from the hand
+  fits (:func:`wrists_from_hands`).
 * Stage I (:func:`fit_body_placement`): the markers' latent placement on the
-  shaped rest mesh jointly with the poses of 12 frames, by the hands' solver
+  shaped rest mesh jointly with the poses of :data:`STAGE_I_FRAMES` frames, by the hands' solver
   (:func:`grabdata.fit.mosh.solve_placement`: markers slide over the mesh,
-  a placement prior keeps each near its start) with the body's prior
-  (:func:`body_pose_terms`).
+  a placement prior of :data:`BODY_PLACEMENT_SIGMA` keeps each near its start) with the body's priors
+  (:func:`body_pose_terms`). The priors are what separate a marker's slide from
+  its joint's angle where the capture barely moves a joint (legs and spine at a
+  table): on tools/bench/fit.py's body they took stage II from 10.6 to 3.0 mm.
 * Shape without a template (:func:`fit_body_shape`): the hands' estimate
   (:func:`grabdata.fit.mosh.fit_shape`) on the body: LM over the betas and
   stage I's poses, the placement held on the surface as it reshapes, a
@@ -42,27 +49,43 @@ from grabdata.fit.rigid import kabsch
 from grabdata.models.body import NUM_BODY_JOINTS, PARENTS, BodyModel
 from grabdata.models.lbs import axis_angle_to_matrix
 
-__all__ = ["MIN_BODY_MARKERS", "NXB", "BODY_PRIOR_SIGMA", "STAGE_I_FRAMES", "ShapedBody", "body_markers", "body_pose_terms", "estimate_body_shape",
+__all__ = ["MIN_BODY_MARKERS", "NXB", "BODY_PRIOR_SIGMA", "JOINT_PRIOR_SIGMA", "STAGE_I_FRAMES", "default_prior_sigma", "wrists_from_hands", "ShapedBody", "body_markers", "body_pose_terms", "estimate_body_shape",
            "fit_body_frames", "fit_body_placement", "fit_body_shape"]
 
 #: Unknowns per frame: global orient 3, 21 body joints × 3, translation 3.
 NXB = 3 + 3 * (NUM_BODY_JOINTS - 1) + 3
 #: One sigma (radians) of the Gaussian prior on each body joint's axis-angle, about the rest (T-) pose:
-#: weak, it only settles the twists the markers leave free (upper arm, forearm).
+#: weak, it only settles the twists the markers leave free (upper arm, forearm). Joints in
+#: :data:`JOINT_PRIOR_SIGMA` get their own.
 BODY_PRIOR_SIGMA = 1.0
+#: Joints (by name) whose prior is tighter than :data:`BODY_PRIOR_SIGMA`, radians. The three spine
+#: joints, neck and head: a chain of short segments with few markers (T10, STRN, RBAK; C7 and CLAV
+#: are often hidden), so neighbours counter-rotate almost freely (stage I's poses had spine1 and
+#: spine2 turned 30-80 degrees against each other, their skin 5-14 cm off); a spine bends over
+#: all its joints, 0.3 rad each. The toes (foot): three markers on a short lever, stage I's
+#: slides pass into a toe angle; they flex little when standing.
+JOINT_PRIOR_SIGMA = {"spine1": 0.3, "spine2": 0.3, "spine3": 0.3, "neck": 0.3, "head": 0.3, "left_foot": 0.1, "right_foot": 0.1}
 #: Stage II tracking: one sigma (radians) of a body joint's change from the last frame solved.
 #: Loose against the markers (1 mm on a 0.5 m limb is 0.002 rad); it holds the joints whose
 #: markers are all missing in a frame where they were.
 TRACK_SIGMA = 0.2
-#: Stage I's frames (MoSh's 12: unlike the hands', more frames measured worse on the body, whose
-#: T-pose-centred prior pulls every extra frame's pose the same way).
-STAGE_I_FRAMES = 12
-#: Stage I: the limb joints whose twist about their own bone gets a prior (collars, shoulders, hips, knees, ankles;
-#: not the elbows, which carry the forearm's pronation).
-TWIST_JOINTS = (13, 14, 16, 17, 1, 2, 4, 5, 7, 8)
-#: Stage I: one sigma (radians) of that twist; None: no twist prior. On a synthetic capture
-#: (3 seeds) it took the body's stage I from 3.8 ± 2.9 to 2.8 ± 3.0 mm (median 2.9 → 1.4).
+#: Stage I's frames. MoSh's 12 measured worse than 24 once the spine and twist priors hold the
+#: gauges (tools/bench/fit.py's body, 3 seeds, and a second capture: 12 → 24 took stage II from
+#: 3.8 to 3.3 mm and 4.5 to 3.9 mm); 36 and 48 were worse again.
+STAGE_I_FRAMES = 24
+#: The joints whose twist about their own bone gets a prior: collars, hips, knees, ankles and the
+#: spine (not the shoulders, whose twist the elbow markers see and which the arms turn by 25 degrees
+#: and more when reaching: a prior there pulled the right arm's markers 1-2 cm; not the elbows,
+#: which carry the forearm's pronation).
+TWIST_JOINTS = (13, 14, 1, 2, 4, 5, 7, 8, 3, 6, 9)
+#: Stage I: one sigma (radians) of that twist; None: no twist prior.
 BODY_TWIST_SIGMA = 0.1
+#: Stage II: the same twist prior's sigma (radians); None: none.
+STAGE_II_TWIST_SIGMA = 0.1
+#: Stage I's placement prior for the body, metres (the hands' :data:`~grabdata.fit.mosh.PLACEMENT_SIGMA` is
+#: 10 mm): the body's 12-24 frames barely move the legs and spine, so the data separate a marker's slide
+#: from its joint's angle less well (5 mm against 10: stage I 2.5 → 2.2 mm, stage II 3.3 → 3.0 mm).
+BODY_PLACEMENT_SIGMA = 0.005
 #: Shape estimate: its LM iterations (dense in the frames' poses, so a fixed short schedule).
 SHAPE_ITERATIONS = 15
 #: Shape estimates of :func:`estimate_body_shape` (the first at the start placement, each later one at stage I's).
@@ -72,6 +95,21 @@ MIN_BODY_MARKERS = 10
 #: Joints whose markers give the rigid start of the root: pelvis, spine, neck, head, hips, collars.
 TORSO_JOINTS = (0, 1, 2, 3, 6, 9, 12, 13, 14, 15)
 _BP = tuple(PARENTS[:NUM_BODY_JOINTS])
+
+
+def default_prior_sigma() -> np.ndarray:
+    """(63,) float64: :data:`BODY_PRIOR_SIGMA` on every body joint's 3 columns, :data:`JOINT_PRIOR_SIGMA` where named."""
+    from grabdata.models.body import JOINT_NAMES
+
+    s = np.full((NUM_BODY_JOINTS - 1, 3), BODY_PRIOR_SIGMA)
+    for name, v in JOINT_PRIOR_SIGMA.items():
+        s[JOINT_NAMES.index(name) - 1] = v
+    return s.reshape(-1)
+
+
+
+#: A twist joint with several children turns about the bone to this one (spine3: the neck, between the collars).
+_TWIST_CHILD = {9: 12}
 _DESC = mosh.descendants(_BP)
 
 
@@ -125,43 +163,51 @@ def body_markers(shaped: ShapedBody, placement: mosh.Placement, x: torch.Tensor)
     return mosh._face_point(tri, torch.as_tensor(placement.barycentric), torch.as_tensor(placement.offset, dtype=torch.float64))
 
 
-class _BodyFrames:
-    """Gauss-Newton system of B independent body frames (state: observations, mask, weights, optional tracking target)."""
+def _per_joint(value) -> torch.Tensor:
+    """A prior's scale or centre on the 63 body-joint columns: a float (every column) or 63 values → (63,) float64;
+    None: the default scale (:func:`default_prior_sigma`)."""
+    v = torch.as_tensor(np.asarray(default_prior_sigma() if value is None else value, np.float64)).reshape(-1)
+    if v.numel() not in (1, 63):
+        raise ValueError(f"a body prior takes one value or 63 (21 joints x 3), got {v.numel()}")
+    return v.expand(63).clone()
 
-    def __init__(self, shaped: ShapedBody, placement: mosh.Placement, obs: torch.Tensor, mask: torch.Tensor, prior_sigma: float,
+
+class _BodyFrames:
+    """Gauss-Newton system of B independent body frames (state: observations, mask, weights, the linear pose
+    prior ``(A, a)``: residuals ``A x - a`` (:func:`_prior_rows`), optional tracking target)."""
+
+    def __init__(self, shaped: ShapedBody, placement: mosh.Placement, obs: torch.Tensor, mask: torch.Tensor, prior,
                  target: torch.Tensor | None = None, track_sigma: float = TRACK_SIGMA):
         self.shaped, self.placement, self.obs = shaped, placement, obs
         self.w = mask[..., None].double() / mosh.MARKER_SIGMA
-        self.ps = 1.0 / prior_sigma
+        self.A, self.a = prior
+        self.AtA = self.A.T @ self.A
         self.target, self.ts = target, 1.0 / track_sigma
 
-    def _extra(self, x: torch.Tensor):
-        """Prior (and tracking) residuals on the body joints: (B, n) values and their (B, 63) diagonal Jacobian."""
-        r = [x[:, 3:66] * self.ps]
-        d = [torch.full_like(x[:, 3:66], self.ps)]
+    def _extra(self, x: torch.Tensor) -> list[torch.Tensor]:
+        """Prior (and tracking) residuals: (B, n) each."""
+        r = [x @ self.A.T - self.a]
         if self.target is not None:
             r.append((x[:, 3:66] - self.target[:, 3:66]) * self.ts)
-            d.append(torch.full_like(x[:, 3:66], self.ts))
-        return r, d
+        return r
 
     def cost(self, x: torch.Tensor) -> torch.Tensor:
         r = ((body_markers(self.shaped, self.placement, x) - self.obs) * self.w).reshape(len(x), -1)
-        return (r * r).sum(1) + sum((e * e).sum(1) for e in self._extra(x)[0])
+        return (r * r).sum(1) + sum((e * e).sum(1) for e in self._extra(x))
 
     def system(self, x: torch.Tensor):
         B = len(x)
         m, dm, _ = mosh.markers_with_jacobian(self.shaped, self.placement, x)
         r = ((m - self.obs) * self.w).reshape(B, -1)
         J = (dm * self.w[..., None]).reshape(B, -1, NXB)
-        H = J.transpose(1, 2) @ J
-        g = (J.transpose(1, 2) @ r[..., None])[..., 0]
-        diag = torch.zeros(B, NXB, dtype=x.dtype)
-        extra, dextra = self._extra(x)
-        for e, de in zip(extra, dextra):
-            diag[:, 3:66] += de * de
-            g[:, 3:66] += de * e
+        H = J.transpose(1, 2) @ J + self.AtA
+        extra = self._extra(x)
+        g = (J.transpose(1, 2) @ r[..., None])[..., 0] + extra[0] @ self.A
+        if self.target is not None:
+            g[:, 3:66] += self.ts * extra[1]
+            H = H + torch.diag_embed(torch.cat([torch.zeros(3), torch.full((63,), self.ts**2), torch.zeros(3)]).to(x.dtype)).expand(B, -1, -1)
         cost = (r * r).sum(1) + sum((e * e).sum(1) for e in extra)
-        return cost, g, H + torch.diag_embed(diag)
+        return cost, g, H
 
 
 def _torso_columns(shaped: ShapedBody, placement: mosh.Placement) -> np.ndarray:
@@ -189,15 +235,18 @@ def _rigid_start(shaped: ShapedBody, placement: mosh.Placement, obs: np.ndarray)
 
 
 def fit_body_frames(shaped: ShapedBody, placement: mosh.Placement, points, *, chunk: int = 8, iterations: int = 10,
-                    first_iterations: int = 40, prior_sigma: float = BODY_PRIOR_SIGMA) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                    first_iterations: int = 40, prior_sigma=None, prior_mean=None,
+                    twist_sigma: float | None = STAGE_II_TWIST_SIGMA, twist_joints=TWIST_JOINTS) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Stage II for the body: every frame's pose from its markers.
 
     shaped: the body with its betas. placement: the M markers' placement on its
     mesh. points: (T, M, 3) float metres, NaN missing. Frames are solved in
     chunks of ``chunk`` (``first_iterations`` LM iterations for the first frame,
     ``iterations`` for the chunks after it), each started from the last frame solved with
-    the root from the torso markers' rigid fit; the first frame is solved alone. Returns (x (T, 69) float64,
-    rms (T,) metres, NaN with no marker seen; visible (T,) int).
+    the root from the torso markers' rigid fit; the first frame is solved alone. The pose prior:
+    :func:`body_pose_terms`'s (prior_sigma: one value or 63, default :func:`default_prior_sigma`;
+    prior_mean: default the rest pose; twist_sigma on twist_joints, None: no twist prior). Returns
+    (x (T, 69) float64, rms (T,) metres, NaN with no marker seen; visible (T,) int).
     """
     M = len(placement.face)
     obs_np = mosh._check_points(points, M)
@@ -205,6 +254,7 @@ def fit_body_frames(shaped: ShapedBody, placement: mosh.Placement, points, *, ch
     mask_np = np.isfinite(obs_np).all(-1)
     with torch_fixed():
         go0, tr0, ok = _rigid_start(shaped, placement, obs_np)
+        prior = _prior_rows(shaped, prior_sigma, twist_sigma, prior_mean, twist_joints)
         obs, mask = torch.from_numpy(np.nan_to_num(obs_np)), torch.from_numpy(mask_np)
         x_all = torch.zeros(T, NXB, dtype=torch.float64)
         prev = torch.zeros(NXB, dtype=torch.float64)
@@ -215,7 +265,7 @@ def fit_body_frames(shaped: ShapedBody, placement: mosh.Placement, points, *, ch
             x0[sel, :3] = torch.from_numpy(go0[s:e][ok[s:e]])
             x0[sel, 66:] = torch.from_numpy(tr0[s:e][ok[s:e]])
             target = None if s == 0 else prev.expand(e - s, NXB)
-            prob = _BodyFrames(shaped, placement, obs[s:e], mask[s:e], prior_sigma, target)
+            prob = _BodyFrames(shaped, placement, obs[s:e], mask[s:e], prior, target)
             x = mosh._lm(prob.system, prob.cost, x0, first_iterations if s == 0 else iterations)
             x_all[s:e] = x
             prev = x[-1]
@@ -226,40 +276,95 @@ def fit_body_frames(shaped: ShapedBody, placement: mosh.Placement, points, *, ch
     return x, np.where(n > 0, np.sqrt(d2.sum(1) / np.maximum(n, 1)), np.nan), n
 
 
-def limb_axes(shaped: ShapedBody) -> dict[int, torch.Tensor]:
+def wrists_from_hands(shaped: ShapedBody, x, hands) -> tuple[np.ndarray, np.ndarray]:
+    """The body's wrist rotations from the hand fits: x (T, 69) → (x with the wrists replaced, used (T, 2) bool).
+
+    No body marker sits on the hand (the hands' own sets carry the wrists), so
+    stage II leaves each wrist's rotation to the prior (the rest pose: ~27
+    degrees off on a synthetic capture, the hand mesh turned with it). A hand
+    fit's ``global_orient`` is that hand's world rotation; the body's wrist
+    holds the hand at it when ``R_world(wrist) = R_hand @ HAND_ROTATION.T``
+    (:data:`grabdata.models.body.HAND_ROTATION`, the capture's relation), so
+    the wrist's local rotation is ``R_world(elbow).T @ R_hand @ HAND_ROTATION.T``,
+    exactly, with nothing else moving (the body's skin barely follows the wrist:
+    the markers do not see it). hands: {"left" | "right": (global_orient (T, 3)
+    radians, ok (T,) bool: frames whose fit saw markers)}; a side absent or a frame
+    not ok keeps stage II's wrist. Closed form: deterministic.
+    """
+    from scipy.spatial.transform import Rotation
+
+    from grabdata.models.body import HAND_ROTATION, JOINT_NAMES
+
+    x = np.array(x, np.float64)
+    T = len(x)
+    used = np.zeros((T, 2), bool)
+    with torch.no_grad():
+        Rg, _ = mosh.world_joints(axis_angle_to_matrix(torch.from_numpy(x[:, :66]).reshape(T, NUM_BODY_JOINTS, 3)), shaped.j_rest, _BP)
+    Rg = Rg.numpy()
+    for i, side in enumerate(("left", "right")):
+        if side not in hands:
+            continue
+        go, ok = hands[side]
+        go = np.asarray(go, np.float64)
+        ok = np.asarray(ok, bool) & np.isfinite(go).all(1)
+        if not ok.any():
+            continue
+        w, e = JOINT_NAMES.index(f"{side}_wrist"), JOINT_NAMES.index(f"{side}_elbow")
+        target = Rotation.from_rotvec(go[ok]).as_matrix() @ HAND_ROTATION.T
+        local = np.einsum("tji,tjk->tik", Rg[ok, e], target)
+        x[np.flatnonzero(ok)[:, None], 3 * w + np.arange(3)] = Rotation.from_matrix(local).as_rotvec()
+        used[:, i] = ok
+    return x, used
+
+
+def limb_axes(shaped: ShapedBody, joints=TWIST_JOINTS) -> dict[int, torch.Tensor]:
     """Joint → (3,) float64 unit bone of the limb segment it turns (towards its one child), on the
     shaped rest body: the collars, shoulders, hips, knees and ankles (:data:`TWIST_JOINTS`)."""
     J = shaped.j_rest
     child = {p: j for j, p in enumerate(_BP) if p >= 0 and sum(q == p for q in _BP) == 1}
-    return {j: (J[child[j]] - J[j]) / torch.linalg.norm(J[child[j]] - J[j]) for j in TWIST_JOINTS}
+    child.update(_TWIST_CHILD)
+    return {j: (J[child[j]] - J[j]) / torch.linalg.norm(J[child[j]] - J[j]) for j in joints}
 
 
-def body_pose_terms(shaped: ShapedBody, prior_sigma: float = BODY_PRIOR_SIGMA, twist_sigma: float | None = BODY_TWIST_SIGMA):
-    """Stage I's pose terms of the body for :func:`grabdata.fit.mosh.solve_placement`: x (K, 69) → (r, J).
-
-    The Gaussian prior of ``prior_sigma`` radians on every body joint's
-    axis-angle (columns 3-65) and, with ``twist_sigma``, a prior on each limb
-    joint's twist about its own bone (:func:`limb_axes`; the gauge it fixes is
-    the hands' one, :data:`grabdata.fit.mosh.TWIST_SIGMA`). All terms are linear in x.
-    """
+def _prior_rows(shaped: ShapedBody, prior_sigma=None, twist_sigma: float | None = BODY_TWIST_SIGMA, prior_mean=None,
+                twist_joints=TWIST_JOINTS) -> tuple[torch.Tensor, torch.Tensor]:
+    """The body's linear pose prior: residuals ``A x - a``; A (P, 69), a (P,) float64 (see :func:`body_pose_terms`)."""
     rows = torch.zeros(63, NXB, dtype=torch.float64)
-    rows[torch.arange(63), 3 + torch.arange(63)] = 1.0 / prior_sigma
-    if twist_sigma is not None:
-        axes = limb_axes(shaped)
+    rows[torch.arange(63), 3 + torch.arange(63)] = 1.0 / _per_joint(prior_sigma)
+    if twist_sigma is not None and len(twist_joints):
+        axes = limb_axes(shaped, twist_joints)
         tw = torch.zeros(len(axes), NXB, dtype=torch.float64)
         for i, (j, u) in enumerate(axes.items()):
             tw[i, 3 * j:3 * j + 3] = u / twist_sigma
         rows = torch.cat([rows, tw])
+    x0 = torch.zeros(NXB, dtype=torch.float64)
+    x0[3:66] = _per_joint(0.0 if prior_mean is None else prior_mean)
+    return rows, rows @ x0
+
+
+def body_pose_terms(shaped: ShapedBody, prior_sigma=None, twist_sigma: float | None = BODY_TWIST_SIGMA, prior_mean=None,
+                    twist_joints=TWIST_JOINTS):
+    """Stage I's pose terms of the body for :func:`grabdata.fit.mosh.solve_placement`: x (K, 69) → (r, J).
+
+    A Gaussian prior on every body joint's axis-angle (columns 3-65) about
+    ``prior_mean`` (default the rest pose; one value or 63), one sigma
+    ``prior_sigma`` radians (one value or 63) and, with ``twist_sigma``, a
+    prior on the twist of each of ``twist_joints`` about its own bone
+    (:func:`limb_axes`; the gauge it fixes is the hands' one,
+    :data:`grabdata.fit.mosh.TWIST_SIGMA`). All terms are linear in x.
+    """
+    rows, r0 = _prior_rows(shaped, prior_sigma, twist_sigma, prior_mean, twist_joints)
 
     def terms(x: torch.Tensor):
-        return x @ rows.T, rows.expand(len(x), -1, -1)
+        return x @ rows.T - r0, rows.expand(len(x), -1, -1)
 
     return terms
 
 
 def fit_body_placement(shaped: ShapedBody, points, init: mosh.Placement, *, n_frames: int = STAGE_I_FRAMES, seed: int = 0,
-                       iterations: int = 40, placement_sigma: float = mosh.PLACEMENT_SIGMA,
-                       prior_sigma: float = BODY_PRIOR_SIGMA, twist_sigma: float | None = BODY_TWIST_SIGMA) -> mosh.PlacementFit:
+                       iterations: int = 40, placement_sigma: float = BODY_PLACEMENT_SIGMA,
+                       prior_sigma=None, twist_sigma: float | None = BODY_TWIST_SIGMA, prior_mean=None,
+                       twist_joints=TWIST_JOINTS) -> mosh.PlacementFit:
     """Stage I for the body: the latent marker placement, jointly with the poses of ``n_frames`` frames.
 
     points: (T, M, 3) float metres, NaN missing; init: the starting placement
@@ -277,8 +382,10 @@ def fit_body_placement(shaped: ShapedBody, points, init: mosh.Placement, *, n_fr
     obs_np = obs_all[frames]
     mask_np = np.isfinite(obs_np).all(-1)
     with torch_fixed():
-        x = torch.from_numpy(fit_body_frames(shaped, init, obs_np, chunk=len(frames), first_iterations=20, prior_sigma=prior_sigma)[0])
-        placement, x = mosh.solve_placement(shaped, obs_np, init, x, body_pose_terms(shaped, prior_sigma, twist_sigma),
+        # the start poses without the twist prior (with it: stage II 0.3 mm worse on a second capture, 3 seeds)
+        x = torch.from_numpy(fit_body_frames(shaped, init, obs_np, chunk=len(frames), first_iterations=20, prior_sigma=prior_sigma,
+                                             prior_mean=prior_mean, twist_sigma=None)[0])
+        placement, x = mosh.solve_placement(shaped, obs_np, init, x, body_pose_terms(shaped, prior_sigma, twist_sigma, prior_mean, twist_joints),
                                             iterations=iterations, placement_sigma=placement_sigma)
         pred = body_markers(shaped, placement, x).numpy()
     d2 = ((pred - obs_np) ** 2).sum(-1)[mask_np]
@@ -297,7 +404,7 @@ def _shaped_with(base: ShapedBody, model: BodyModel, betas: torch.Tensor) -> Sha
 
 
 def fit_body_shape(model: BodyModel, placement: mosh.Placement, points, poses, *, iterations: int = SHAPE_ITERATIONS,
-                   n_betas: int = 10, shape_sigma: float = mosh.SHAPE_SIGMA, prior_sigma: float = BODY_PRIOR_SIGMA,
+                   n_betas: int = 10, shape_sigma: float = mosh.SHAPE_SIGMA, prior_sigma=None,
                    twist_sigma: float | None = BODY_TWIST_SIGMA) -> tuple[np.ndarray, np.ndarray]:
     """Stage I without a template: the body's shape coefficients from its markers.
 

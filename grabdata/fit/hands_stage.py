@@ -33,7 +33,9 @@ Parameters (the ``[fit_hands]`` table of a pipeline config):
 * ``body_stage_i_frames``: frames of the body's stage I (default :data:`grabdata.fit.body_fit.STAGE_I_FRAMES`);
 * ``body``: also fit the whole body (:mod:`grabdata.fit.body_fit`) where the sequence has the
   capture's 45 body markers (default true); its ``body_pose`` rows (model ``body``) carry
-  63 body values then the left and right hand fits' 45 each, as :class:`~grabdata.models.body.BodyModel` takes them.
+  63 body values then the left and right hand fits' 45 each, as :class:`~grabdata.models.body.BodyModel` takes them;
+  the wrists' rotations come from the hand fits' orientations where a hand was fitted
+  (:func:`grabdata.fit.body_fit.wrists_from_hands`: no body marker sees them).
 """
 
 from __future__ import annotations
@@ -324,6 +326,9 @@ def _fit_body(m, unit, params, subject, seed, subject_markers, frame_fits, notes
     estimates the body's shape too (:func:`grabdata.fit.body_fit.estimate_body_shape`)
     and the unit notes the betas.
 
+    The hands are fitted first: each wrist's rotation comes from its hand fit's
+    orientation (:func:`grabdata.fit.body_fit.wrists_from_hands`).
+
     Returns (FrameFit with pose = 63 body + 45 left + 45 right hand values (the hand
     fits' poses, zeros where a hand was not fitted), (names, PlacementFit, vertex (M,)),
     the subject's labels outside the body set) or None.
@@ -362,6 +367,9 @@ def _fit_body(m, unit, params, subject, seed, subject_markers, frame_fits, notes
         notes.append("body: no shape template (fit_hands.betas_root) and estimate_shape = false; the mean body shape is used")
     shaped = body_fit.ShapedBody(_body_model(), betas)
     x, rms, visible = body_fit.fit_body_frames(shaped, pfit.placement, _points(m, cols))
+    # the body markers do not see the wrists: their rotation comes from the hand fits' orientation
+    x, _ = body_fit.wrists_from_hands(shaped, x, {side: (frame_fits[f"{side}_hand"][0].global_orient, np.isfinite(frame_fits[f"{side}_hand"][0].rms))
+                                                  for side in ("left", "right") if f"{side}_hand" in frame_fits})
     T = len(x)
     hands = [frame_fits[f"{side}_hand"][0].hand_pose if f"{side}_hand" in frame_fits else np.zeros((T, 45)) for side in ("left", "right")]
     fit = mosh.FrameFit(x[:, :3], np.concatenate([x[:, 3:66]] + hands, 1), x[:, 66:69], rms, visible)
@@ -371,7 +379,7 @@ def _fit_body(m, unit, params, subject, seed, subject_markers, frame_fits, notes
 FIT_HANDS = register(
     Stage(
         name="fit_hands",
-        version=3,
+        version=4,
         plan=plan_fit_hands,
         run=run_fit_hands,
         description="labelled hand markers → marker_placement (stage I, per subject) + body_pose (stage II, per frame)",

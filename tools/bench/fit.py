@@ -17,7 +17,9 @@ known) on the subject's pooled frames, then stage II
 (:func:`grabdata.fit.mosh.fit_frames`) on every sequence with the fitted
 placement. Prints one JSON object: stage I latent-marker error and stage II
 vertex-to-vertex error (mm: mean, std, median over markers / frames, all
-seeds and hands), stage II alone (the true placement, first seed), stage I seconds per hand, stage II frames/s per hand on one
+seeds and hands), stage I per seed (``stage_i_per_seed_mm``: each seed's mean
+over its markers, and the mean, sample std and median of those: Table S.1's ±
+is plausibly over its 3 seeds, so this is the figure to set beside it), stage II alone (the true placement, first seed), stage I seconds per hand, stage II frames/s per hand on one
 thread, and Table S.1's figures beside them.
 
 With ``--body`` (the default) a second capture of the same session with the
@@ -26,14 +28,20 @@ body-free one, so they do not move with the flag) gives the body's figures
 under ``"body"``, by the same protocol: stage I
 (:func:`grabdata.fit.body_fit.fit_body_placement`, ``[fit_hands]
 body_stage_i_frames`` frames, ring start, betas known, each seed) and stage II
-(:func:`grabdata.fit.body_fit.fit_body_frames`): latent-marker error and
-vertex-to-vertex error (mm; the body component's vertices, the skin the
+(:func:`grabdata.fit.body_fit.fit_body_frames`): latent-marker error (also per
+seed) and vertex-to-vertex error (mm; the body component's vertices, the skin the
 body markers ride; fingers come from the hand fits), stage I seconds and
-stage II frames/s on one thread. ``"body"."shape_estimate"`` (first seed):
+stage II frames/s on one thread. As in the pipeline, both hands are fitted on
+the body capture first (each seed, the hands' protocol) and the body's wrist
+rotations come from their orientations
+(:func:`grabdata.fit.body_fit.wrists_from_hands`, inside the stage II timing):
+``wrist_error_deg`` is the wrists' world rotation error with them,
+``wrist_error_deg_body_markers_only`` without (the body component's v2v barely
+sees the wrists: no body marker does). ``"body"."shape_estimate"`` (first seed):
 :func:`grabdata.fit.body_fit.estimate_body_shape` from the mean shape's
 marker set in a ring start, the mean rest-vertex distance of the estimated
 and of the mean shape to the true one (mm), its seconds, and stage I's
-latent-marker error on the estimated shape. The body adds ~1-2 minutes.
+latent-marker error on the estimated shape. The body adds ~1.5 minutes.
 """
 
 from __future__ import annotations
@@ -76,6 +84,54 @@ def _pipeline_frames(key: str = "stage_i_frames", default: int = mosh.STAGE_I_FR
     return int(cfg.get("fit_hands", {}).get(key, default))
 
 
+def per_seed(errors: list[np.ndarray], seeds: list[int]) -> dict:
+    """Stage I per seed: each seed's mean latent-marker error (mm; over all its markers, both hands for the hands)
+    and the mean, sample std (ddof 1) and median of those means, Table S.1's ± plausibly being over its 3 seeds."""
+    per = len(errors) // len(seeds)
+    means = np.array([np.concatenate(errors[i * per:(i + 1) * per]).mean() for i in range(len(seeds))])
+    return {"seeds": [float(m) for m in means], "mean": float(means.mean()), "std": float(means.std(ddof=1)) if len(means) > 1 else 0.0,
+            "median": float(np.median(means))}
+
+
+def _hand_orients(seqs: dict, bp: pd.DataFrame, mp: pd.DataFrame, seed: int) -> dict:
+    """Both hands fitted on a capture by the hands' protocol (ring start from ``seed``'s stream, the
+    pipeline's stage I frames, betas known): {sequence: {side: (global_orient (T, 3), ok (T,))}}."""
+    n_frames = _pipeline_frames()
+    out = {sid: {} for sid in seqs}
+    for side in SIDES:
+        model = f"{side}_hand"
+        betas = np.asarray(bp[bp["model"] == model]["betas"].iloc[0], np.float64)
+        truth_p = mp[(mp["model"] == model) & (mp["subject"] == "s1")]
+        names = list(truth_p["marker"])
+        shaped = mosh.ShapedHand(_hand(side), betas)
+        pooled = np.concatenate([_points(m, hand_columns(m.labels, "s1", names)[0]) for m in seqs.values()])
+        rng = np.random.default_rng(np.random.SeedSequence([seed, SIDES.index(side), 0x1A]))
+        init = mosh.random_ring_placement(shaped.faces.numpy(), truth_p["vertex"].to_numpy(), truth_p["offset"].to_numpy(np.float64), rng)
+        pfit = mosh.fit_placement(shaped, pooled, init, names=names, seed=seed, n_frames=n_frames)
+        for sid, m in seqs.items():
+            fit = mosh.fit_frames(shaped, pfit.placement, _points(m, hand_columns(m.labels, "s1", names)[0]), names=names)
+            out[sid][side] = (fit.global_orient, np.isfinite(fit.rms))
+    return out
+
+
+def _wrist_error(shaped, x: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """Both wrists' world rotation error per frame, degrees: (2 T,)."""
+    from scipy.spatial.transform import Rotation
+
+    from grabdata.fit import body_fit as bf
+    from grabdata.models.body import JOINT_NAMES
+    from grabdata.models.lbs import axis_angle_to_matrix
+
+    def world(v):
+        with torch.no_grad():
+            return mosh.world_joints(axis_angle_to_matrix(torch.from_numpy(v[:, :66]).reshape(-1, 22, 3)), shaped.j_rest, bf._BP)[0].numpy()
+
+    a, b = world(x), world(truth)
+    j = [JOINT_NAMES.index("left_wrist"), JOINT_NAMES.index("right_wrist")]
+    rel = np.einsum("tjik,tjil->tjkl", a[:, j], b[:, j]).reshape(-1, 3, 3)
+    return np.degrees(Rotation.from_matrix(rel).magnitude())
+
+
 def bench_body(tmp: Path, seconds: float, seeds: list[int], objects: list[str], intents: list[str]) -> dict:
     """The body's figures on a body capture of the same session (see the module docstring)."""
     from grabdata.capture.body import body_marker_set
@@ -103,8 +159,9 @@ def bench_body(tmp: Path, seconds: float, seeds: list[int], objects: list[str], 
         truth_x[sid] = np.concatenate([np.stack(tr["global_orient"].to_numpy()), np.stack(tr["pose"].to_numpy())[:, :63],
                                        np.stack(tr["transl"].to_numpy())], 1).astype(np.float64)
     ref = mosh.Placement(truth_p["face"].to_numpy(np.int64), np.stack(truth_p["barycentric"].to_numpy()).astype(np.float64), truth_p["offset"].to_numpy(np.float64))
-    e1, e2, e2_true, t1, fps = [], [], [], [], []
+    e1, e2, e2_true, t1, fps, wrist, wrist_alone = [], [], [], [], [], [], []
     for seed in seeds:
+        hands = _hand_orients(seqs, bp, mp, seed)  # the hands first, as the pipeline fits them
         rng = np.random.default_rng(np.random.SeedSequence([seed, 2, 0x1A]))  # the pipeline's body stream
         init = mosh.random_ring_placement(shaped.faces.numpy(), truth_p["vertex"].to_numpy(), truth_p["offset"].to_numpy(np.float64), rng)
         t = time.perf_counter()
@@ -115,9 +172,12 @@ def bench_body(tmp: Path, seconds: float, seeds: list[int], objects: list[str], 
         for sid, m in seqs.items():
             pts = _points(m, hand_columns(m.labels, "s1", names)[0])
             t = time.perf_counter()
-            x, _, _ = bf.fit_body_frames(shaped, pfit.placement, pts)
+            x_markers, _, _ = bf.fit_body_frames(shaped, pfit.placement, pts)
+            x = bf.wrists_from_hands(shaped, x_markers, hands[sid])[0]
             elapsed += time.perf_counter() - t
             frames += len(pts)
+            wrist_alone.append(_wrist_error(shaped, x_markers, truth_x[sid]))
+            wrist.append(_wrist_error(shaped, x, truth_x[sid]))
             with torch.no_grad():
                 true_v = shaped.skin(torch.from_numpy(truth_x[sid]), keep).numpy()
                 e2.append(vertex_to_vertex(shaped.skin(torch.from_numpy(x), keep).numpy(), true_v))
@@ -140,8 +200,11 @@ def bench_body(tmp: Path, seconds: float, seeds: list[int], objects: list[str], 
 
     return {
         "stage_i_mm": summary(np.concatenate(e1)),
+        "stage_i_per_seed_mm": per_seed(e1, seeds),
         "stage_ii_mm": summary(np.concatenate(e2)),
         "stage_ii_mm_true_placement": summary(np.concatenate(e2_true)),
+        "wrist_error_deg": summary(np.concatenate(wrist)),
+        "wrist_error_deg_body_markers_only": summary(np.concatenate(wrist_alone)),
         "stage_i_seconds": float(np.median(t1)),
         "stage_ii_frames_per_second": float(np.median(fps)),
         "shape_estimate": {"rest_vertex_mm_estimated": rest_err(est), "rest_vertex_mm_mean_shape": rest_err(np.zeros(10)),
@@ -201,6 +264,7 @@ def bench(seconds: float, seeds: list[int], objects: list[str], intents: list[st
                 fps.append(frames / elapsed)
         out = {
             "stage_i_mm": summary(np.concatenate(e1)),
+            "stage_i_per_seed_mm": per_seed(e1, seeds),
             "stage_ii_mm": summary(np.concatenate(e2)),
             "stage_ii_mm_true_placement": summary(np.concatenate(e2_true)),
             "stage_i_seconds_per_hand": float(np.median(t1)),
@@ -234,12 +298,17 @@ def main() -> None:
     a, v = TABLE_S1["adapted"], TABLE_S1["vanilla"]
     for name, s1, s2 in (("grabdata", r["stage_i_mm"], r["stage_ii_mm"]), ("S.1 adapted", a["stage_i"], a["stage_ii"]), ("S.1 vanilla", v["stage_i"], v["stage_ii"])):
         print(f"{name:<12} stage I {s1['mean']:.2f} ± {s1['std']:.2f} (median {s1['median']:.2f})   stage II {s2['mean']:.2f} ± {s2['std']:.2f} (median {s2['median']:.2f}) mm")
+    ps = r["stage_i_per_seed_mm"]
+    print(f"grabdata     stage I per seed {ps['mean']:.2f} ± {ps['std']:.2f} (median {ps['median']:.2f}) mm (S.1 adapted {a['stage_i']['mean']:.2f} ± {a['stage_i']['std']:.2f})")
     print(f"stage I {r['stage_i_seconds_per_hand']:.1f} s per hand; stage II {r['stage_ii_frames_per_second']:.0f} frames/s per hand (1 thread)")
     if "body" in r:
         b = r["body"]
         s1, s2, e = b["stage_i_mm"], b["stage_ii_mm"], b["shape_estimate"]
         print(f"body         stage I {s1['mean']:.2f} ± {s1['std']:.2f} (median {s1['median']:.2f})   stage II {s2['mean']:.2f} ± {s2['std']:.2f} (median {s2['median']:.2f}) mm; "
               f"stage I {b['stage_i_seconds']:.1f} s, stage II {b['stage_ii_frames_per_second']:.0f} frames/s (1 thread)")
+        ps = b["stage_i_per_seed_mm"]
+        print(f"body         stage I per seed {ps['mean']:.2f} ± {ps['std']:.2f} (median {ps['median']:.2f}) mm; wrists {b['wrist_error_deg']['mean']:.1f}° "
+              f"from the hand fits ({b['wrist_error_deg_body_markers_only']['mean']:.1f}° from the body markers alone)")
         print(f"body shape estimate: rest vertices {e['rest_vertex_mm_estimated']:.1f} mm from the truth (mean shape {e['rest_vertex_mm_mean_shape']:.1f} mm)")
 
 
