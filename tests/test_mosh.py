@@ -260,3 +260,15 @@ def test_fitting_kinematics_match_the_model_library(hand, motion):
     kin = forward_kinematics(R, shaped.j_rest.expand(len(x), 16, 3), PARENTS)
     np.testing.assert_allclose(joints.numpy(), kin.joints.numpy(), atol=1e-12)
     np.testing.assert_allclose(Rg.numpy(), kin.transforms[..., :3, :3].numpy(), atol=1e-12)
+
+
+def test_the_frame_picker_draws_with_its_seed_when_no_frame_sees_every_marker():
+    """A body marker that is always hidden leaves no frame with every marker: the picker still draws from the
+    frames that see the most, so different seeds pick different frames (S.8 repeats stage I over seeds)."""
+    visible = np.ones((200, 10), bool)
+    visible[:, 3] = False  # never seen
+    visible[::7, 5] = False  # these frames see one marker fewer
+    picks = {tuple(mosh.pick_frames(visible, 12, seed)) for seed in range(4)}
+    assert len(picks) > 1
+    for p in picks:
+        assert len(p) == 12 and visible[list(p)].sum(1).min() == 9 and list(p) == sorted(p)

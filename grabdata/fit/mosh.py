@@ -294,9 +294,11 @@ def random_ring_placement(faces: np.ndarray, vertex: np.ndarray, offset: np.ndar
 def pick_frames(visible: np.ndarray, n: int, seed: int) -> np.ndarray:
     """Stage I's frames: ``n`` sorted frame ids, seeded, preferring frames with every marker visible.
 
-    visible: (T, M) bool. The candidates (every marker seen, or else the
-    frames with the most markers seen) are cut into n consecutive blocks and
-    one frame is drawn from each, so the picks spread over the sequence.
+    visible: (T, M) bool. The candidates (every marker seen, or else every
+    frame that sees as many markers as the n-th best does: a pool the seed
+    can draw from even where no frame sees them all, as on a body with a
+    marker that is always hidden) are cut into n consecutive blocks and one
+    frame is drawn from each, so the picks spread over the sequence.
     """
     visible = np.asarray(visible, bool)
     T = len(visible)
@@ -304,7 +306,11 @@ def pick_frames(visible: np.ndarray, n: int, seed: int) -> np.ndarray:
         raise ValueError("no frames to pick from: the sequence is empty")
     count = visible.sum(1)
     full = np.flatnonzero(count == visible.shape[1])
-    cand = full if len(full) >= n else np.sort(np.argsort(-count, kind="stable")[: max(n, len(full))])
+    if len(full) >= n:
+        cand = full
+    else:
+        nth_best = np.sort(count)[::-1][min(n, T) - 1]
+        cand = np.flatnonzero(count >= nth_best)
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0x3051]))
     if len(cand) <= n:
         return np.sort(cand)
