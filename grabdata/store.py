@@ -49,9 +49,20 @@ STAGING = ".staging"
 HASH_ALGORITHM = "blake3"  # content hashes of artifacts and inputs, hex
 
 
+# Files at least this large are hashed on all cores (BLAKE3's tree hashing gives the same
+# digest whatever the thread count): 120 MB in 11 ms on 2 cores against 21 ms on one.
+# Smaller files stay on one thread: a folder's many small files are hashed by
+# several workers at once already, and starting threads would cost more than it saves.
+PARALLEL_HASH_BYTES = 16 << 20
+
+
 def hash_file(path: str | os.PathLike[str]) -> str:
-    """Hex BLAKE3 of a file's bytes (the manifest's content hash; ~5 GB/s here, a fifth of SHA-256.s cost)."""
-    return blake3.blake3(max_threads=1).update_mmap(os.fspath(path)).hexdigest() if os.path.getsize(path) else blake3.blake3().hexdigest()
+    """Hex BLAKE3 of a file's bytes (the manifest's content hash; ~5 GB/s a core here, a fifth of SHA-256's cost)."""
+    size = os.path.getsize(path)
+    if not size:
+        return blake3.blake3().hexdigest()
+    threads = blake3.blake3.AUTO if size >= PARALLEL_HASH_BYTES else 1
+    return blake3.blake3(max_threads=threads).update_mmap(os.fspath(path)).hexdigest()
 
 
 def hash_config(config: object) -> str:
