@@ -217,3 +217,32 @@ def test_view_draws_the_body_mesh_beside_the_hands(session, tmp_path):
     entities = {c.entity_path for c in RrdReader(rrd).stream()}
     assert {"/world/truth/body", "/world/truth/right_hand", "/world/markers"} <= entities, entities
     assert posed_body(root, sequence) is None  # an unfitted root has no body rows: nothing drawn
+
+
+def test_fitted_body_turns_its_hands_to_the_fitted_hands(session, tmp_path):
+    """grabdata fit on a body capture: the body rows' wrists hold each hand at its own fit's orientation
+    (body_fit.wrists_from_hands in the fit_hands stage; the body markers alone leave the wrists ~27° off)."""
+    from grabdata.pipeline.executors import LocalExecutor
+    from grabdata.pipeline.runner import run_stage
+
+    root = tmp_path / "root"
+    store = Store(root)
+    run_stage("ingest", store, {"sources": [str(session.out / "s1" / "mug_lift_1.c3d")]}, executor=LocalExecutor(1), progress=False)
+    params = {"init": "nominal", "betas_root": str(session.truth), "stage_i_frames": 24}
+    report = run_stage("fit_hands", store, params, executor=LocalExecutor(1), progress=False)
+    assert report.ran == ["s1_mug_lift_1"], report.failed
+    t = parquet.read_table(root / "body_pose", "body_pose")
+    rows = {}
+    for model in ("body", "left_hand", "right_hand"):
+        s = t.filter(pc.equal(t["model"].cast("string"), model)).sort_by("frame")
+        rows[model] = (np.stack(s["global_orient"].to_numpy(zero_copy_only=False)).astype(np.float64),
+                       np.array(s["pose"].to_pylist(), np.float64), np.stack(s["transl"].to_numpy(zero_copy_only=False)).astype(np.float64),
+                       np.array(s["betas"].to_pylist(), np.float64))
+    go, pose, tr, betas = rows["body"]
+    m, out = _posed(go, pose, tr, betas)
+    for side in ("left", "right"):
+        hgo = rows[f"{side}_hand"][0]
+        got = m.hand_model_params(side, out, torch.tensor(betas))["global_orient"].numpy()
+        angle = (Rotation.from_rotvec(got) * Rotation.from_rotvec(hgo).inv()).magnitude()
+        ok = np.isfinite(hgo).all(1)
+        assert ok.mean() > 0.9 and np.rad2deg(angle[ok]).max() < 0.5, (side, np.rad2deg(angle[ok]).max())
