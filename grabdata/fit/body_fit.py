@@ -393,14 +393,8 @@ def fit_body_placement(shaped: ShapedBody, points, init: mosh.Placement, *, n_fr
 
 
 def _shaped_with(base: ShapedBody, model: BodyModel, betas: torch.Tensor) -> ShapedBody:
-    """A copy of ``base`` whose rest vertices and body joints are functions of ``betas`` (k,) (differentiable)."""
-    k = betas.shape[0]
-    f64 = torch.float64
-    out = object.__new__(ShapedBody)
-    out.__dict__.update(base.__dict__)
-    out.v_shaped = model.v_template.to(f64) + torch.einsum("vck,k->vc", model.shapedirs[..., :k].to(f64), betas)
-    out.j_rest = (model.j_template.to(f64) + torch.einsum("jck,k->jc", model.joint_shapedirs[..., :k].to(f64), betas))[:NUM_BODY_JOINTS]
-    return out
+    """``base`` with its rest vertices and body joints as functions of ``betas`` (:func:`grabdata.fit.mosh.shaped_with`)."""
+    return mosh.shaped_with(base, model, betas, NUM_BODY_JOINTS)
 
 
 def fit_body_shape(model: BodyModel, placement: mosh.Placement, points, poses, *, iterations: int = SHAPE_ITERATIONS,

@@ -835,14 +835,15 @@ def fit_placement(shaped: ShapedHand, points, init: Placement, *, names=None, n_
     return PlacementFit(placement, rest, frames, x.numpy(), float(np.sqrt(d2.mean())))
 
 
-def _shaped_with(base: ShapedHand, model: HandModel, betas: torch.Tensor) -> ShapedHand:
-    """A copy of ``base`` whose rest vertices and joints are functions of ``betas`` (k,) (differentiable)."""
+def shaped_with(base, model, betas: torch.Tensor, n_joints: int | None = None):
+    """A copy of ``base`` (a :class:`ShapedHand`, or the body's ``ShapedBody``) whose rest vertices and
+    first ``n_joints`` joints (all: None) are functions of ``betas`` (k,) (differentiable, for the shape's Jacobian)."""
     k = betas.shape[0]
     f64 = torch.float64
-    out = object.__new__(ShapedHand)
+    out = object.__new__(type(base))
     out.__dict__.update(base.__dict__)
     out.v_shaped = model.v_template.to(f64) + torch.einsum("vck,k->vc", model.shapedirs[..., :k].to(f64), betas)
-    out.j_rest = model.j_template.to(f64) + torch.einsum("jck,k->jc", model.joint_shapedirs[..., :k].to(f64), betas)
+    out.j_rest = (model.j_template.to(f64) + torch.einsum("jck,k->jc", model.joint_shapedirs[..., :k].to(f64), betas))[:n_joints]
     return out
 
 
@@ -884,7 +885,7 @@ def fit_shape(model: HandModel, placement: Placement, points, poses, *, iteratio
         m, dm, _ = markers_with_jacobian(sh, placement, x)
         r = ((m - obs) * w).reshape(K, M * 3)
         Jx = (dm * w[..., None]).reshape(K, M * 3, NX)
-        Jb = torch.func.jacfwd(lambda bb: marker_positions(_shaped_with(base, model, bb), placement, x))(b)  # (K, M, 3, k)
+        Jb = torch.func.jacfwd(lambda bb: marker_positions(shaped_with(base, model, bb), placement, x))(b)  # (K, M, 3, k)
         Jb = (Jb * w[..., None]).reshape(K, M * 3, k)
         H = torch.zeros(N, N, dtype=torch.float64)
         g = torch.zeros(N, dtype=torch.float64)
