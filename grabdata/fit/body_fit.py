@@ -26,7 +26,8 @@ capture's z-up world is folded into ``global_orient`` and ``transl``, as
   a placement prior of :data:`BODY_PLACEMENT_SIGMA` keeps each near its start) with the body's priors
   (:func:`body_pose_terms`). The priors are what separate a marker's slide from
   its joint's angle where the capture barely moves a joint (legs and spine at a
-  table): on tools/bench/fit.py's body they took stage II from 10.6 to 3.0 mm.
+  table): on tools/bench/fit.py's body they took stage II from 10.6 to 3.0 mm (3.6 mm once
+  :func:`grabdata.fit.mosh.pick_frames` drew the frames with its seed).
 * Shape without a template (:func:`fit_body_shape`): the hands' estimate
   (:func:`grabdata.fit.mosh.fit_shape`) on the body: LM over the betas and
   stage I's poses, the placement held on the surface as it reshapes, a
@@ -71,7 +72,8 @@ JOINT_PRIOR_SIGMA = {"spine1": 0.3, "spine2": 0.3, "spine3": 0.3, "neck": 0.3, "
 TRACK_SIGMA = 0.2
 #: Stage I's frames. MoSh's 12 measured worse than 24 once the spine and twist priors hold the
 #: gauges (tools/bench/fit.py's body, 3 seeds, and a second capture: 12 → 24 took stage II from
-#: 3.8 to 3.3 mm and 4.5 to 3.9 mm); 36 and 48 were worse again.
+#: 3.8 to 3.3 mm and 4.5 to 3.9 mm); 36 and 48 were worse again (measured before the frame
+#: picker drew with its seed on the body).
 STAGE_I_FRAMES = 24
 #: The joints whose twist about their own bone gets a prior: collars, hips, knees, ankles and the
 #: spine (not the shoulders, whose twist the elbow markers see and which the arms turn by 25 degrees
@@ -84,7 +86,8 @@ BODY_TWIST_SIGMA = 0.1
 STAGE_II_TWIST_SIGMA = 0.1
 #: Stage I's placement prior for the body, metres (the hands' :data:`~grabdata.fit.mosh.PLACEMENT_SIGMA` is
 #: 10 mm): the body's 12-24 frames barely move the legs and spine, so the data separate a marker's slide
-#: from its joint's angle less well (5 mm against 10: stage I 2.5 → 2.2 mm, stage II 3.3 → 3.0 mm).
+#: from its joint's angle less well (5 mm against 10: stage I 2.5 → 2.2 mm, stage II 3.3 → 3.0 mm,
+#: with the picker's earlier fixed frames).
 BODY_PLACEMENT_SIGMA = 0.005
 #: Shape estimate: its LM iterations (dense in the frames' poses, so a fixed short schedule).
 SHAPE_ITERATIONS = 15
