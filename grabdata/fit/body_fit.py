@@ -70,11 +70,11 @@ JOINT_PRIOR_SIGMA = {"spine1": 0.3, "spine2": 0.3, "spine3": 0.3, "neck": 0.3, "
 #: Loose against the markers (1 mm on a 0.5 m limb is 0.002 rad); it holds the joints whose
 #: markers are all missing in a frame where they were.
 TRACK_SIGMA = 0.2
-#: Stage I's frames. MoSh's 12 measured worse than 24 once the spine and twist priors hold the
-#: gauges (tools/bench/fit.py's body, 3 seeds, and a second capture: 12 → 24 took stage II from
-#: 3.8 to 3.3 mm and 4.5 to 3.9 mm); 36 and 48 were worse again (measured before the frame
-#: picker drew with its seed on the body).
-STAGE_I_FRAMES = 24
+#: Stage I's frames. With the seeded picker (tools/bench/fit.py's body; stage I / stage II mm, 3 seeds):
+#: 12: 2.92 / 3.48, 24: 2.75 / 3.61, 36: 2.55 / 3.37, 48: 2.51 / 3.32, 96: 7.43 / 9.11 (one seed
+#: diverged, 15.9 mm); 36 against 24 on two more captures (seeds 3-5, mug and apple):
+#: 3.90 / 4.20 against 3.91 / 4.26 and 3.67 / 4.08 against 3.83 / 4.35.
+STAGE_I_FRAMES = 36
 #: The joints whose twist about their own bone gets a prior: collars, hips, knees, ankles and the
 #: spine (not the shoulders, whose twist the elbow markers see and which the arms turn by 25 degrees
 #: and more when reaching: a prior there pulled the right arm's markers 1-2 cm; not the elbows,
@@ -85,7 +85,7 @@ BODY_TWIST_SIGMA = 0.1
 #: Stage II: the same twist prior's sigma (radians); None: none.
 STAGE_II_TWIST_SIGMA = 0.1
 #: Stage I's placement prior for the body, metres (the hands' :data:`~grabdata.fit.mosh.PLACEMENT_SIGMA` is
-#: 10 mm): the body's 12-24 frames barely move the legs and spine, so the data separate a marker's slide
+#: 10 mm): the body's few dozen frames barely move the legs and spine, so the data separate a marker's slide
 #: from its joint's angle less well (5 mm against 10: stage I 2.5 → 2.2 mm, stage II 3.3 → 3.0 mm,
 #: with the picker's earlier fixed frames).
 BODY_PLACEMENT_SIGMA = 0.005
