@@ -159,11 +159,8 @@ class ShapedBody:
 
 
 def body_markers(shaped: ShapedBody, placement: mosh.Placement, x: torch.Tensor) -> torch.Tensor:
-    """Marker centres of posed bodies: x (B, 69) → (B, M, 3) float64, metres."""
-    corners = shaped.faces[torch.as_tensor(placement.face)]
-    uniq, inv = torch.unique(corners.reshape(-1), return_inverse=True)
-    tri = shaped.skin(x, uniq)[:, inv.reshape(-1)].reshape(x.shape[0], -1, 3, 3)
-    return mosh._face_point(tri, torch.as_tensor(placement.barycentric), torch.as_tensor(placement.offset, dtype=torch.float64))
+    """Marker centres of posed bodies: x (B, 69) → (B, M, 3) float64, metres (the hands' :func:`grabdata.fit.mosh.marker_positions`)."""
+    return mosh.marker_positions(shaped, placement, x)
 
 
 def _per_joint(value) -> torch.Tensor:

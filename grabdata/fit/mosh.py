@@ -208,7 +208,7 @@ def _face_point(tri: torch.Tensor, bary: torch.Tensor, offset: torch.Tensor) -> 
 
 
 def marker_positions(shaped: ShapedHand, placement: Placement, x: torch.Tensor) -> torch.Tensor:
-    """Marker centres of posed hands: x (B, 51) → (B, M, 3) float64, metres."""
+    """Marker centres of posed hands: x (B, 51) → (B, M, 3) float64, metres (any shaped model with ``faces`` and ``skin``: the body's too)."""
     corners = shaped.faces[torch.as_tensor(placement.face)]  # (M, 3)
     uniq, inv = torch.unique(corners.reshape(-1), return_inverse=True)
     verts = shaped.skin(x, uniq)
