@@ -38,7 +38,7 @@ import blake3
 
 from grabdata import __version__
 from grabdata.errors import StoreError
-from grabdata.io.atomic import atomic_write_bytes, fsync_paths
+from grabdata.io.atomic import atomic_write_bytes, ensure_dir, fsync_paths
 
 __all__ = ["Artifact", "Store", "hash_file", "hash_config", "HASH_ALGORITHM"]
 
@@ -235,13 +235,17 @@ class Store:
         """
         self.commit_many([(staged, list(artifacts), replace_unit)])
 
-    def commit_many(self, batch: Iterable[tuple[Path, list[Artifact], tuple[str, str] | None]], *, cleanup: bool = True) -> None:
+    def commit_many(self, batch: Iterable[tuple[Path, list[Artifact], tuple[str, str] | None]], *, cleanup: bool = True,
+                    files_synced: bool = False) -> None:
         """Commit several units' staged artifacts with one manifest rewrite (see :meth:`commit`).
 
         ``cleanup=False`` leaves the emptied staging folders for the caller to
         remove all at once (the runner clears the whole staging area at the end
         of a stage: removing a few hundred small folders between fsyncs was a
-        third of a small-file ingest).
+        third of a small-file ingest). ``files_synced=True``: the caller has
+        made the staged files durable already (the runner does, ahead, with
+        :class:`~grabdata.io.atomic.SyncAhead`); only the folders that the
+        renames change are synced here.
         """
         current = self.artifacts()
         stale: list[str] = []
@@ -260,15 +264,16 @@ class Store:
                 stale.extend(gone)
             for rel in new:
                 dest = self.root / rel
-                dest.parent.mkdir(parents=True, exist_ok=True)
+                ensure_dir(dest.parent)
                 os.replace(staged / rel, dest)
-                moved.append(dest)
+                if not files_synced:
+                    moved.append(dest)
                 moved.extend(dest.parents[: len(dest.parents) - len(self.root.parents)])  # new folders' entries too
             current.update(new)
             done.append(staged)
         # Staged files were written without fsync (run_unit defers them): their
-        # bytes and the renames into the root become durable together, before
-        # the manifest names them.
+        # bytes (unless the caller synced them ahead) and the renames into the
+        # root become durable together, before the manifest names them.
         fsync_paths(moved)
         self._write_manifest(current)
         for rel in stale:

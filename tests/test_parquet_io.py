@@ -118,3 +118,30 @@ def test_row_groups_that_fail_leave_nothing(tmp_path, monkeypatch):
     with pytest.raises(ValueError, match="a row group of 350 rows"):
         parquet.write_row_groups([markers_table(rec, "seq")], tmp_path / "big.parquet", s)
     assert list(tmp_path.glob("*.parquet")) == [] and list(tmp_path.glob(".big*")) == []
+
+
+@pytest.mark.parametrize("codec", [None, "lz4"])
+def test_small_tables_encoded_in_memory_give_the_streamed_bytes(tmp_path, monkeypatch, codec):
+    """Tables up to IN_MEMORY_BYTES are encoded into memory and written at once: the same file as when streamed,
+    for write_table, a single row group, several, and none."""
+    from grabdata.ingest.tables import markers_row_groups, markers_table
+
+    rec = _recording(tmp_path)
+    s = schema.load("markers")
+
+    def write_all(folder):
+        folder.mkdir()
+        parquet.write_table(markers_table(rec, "seq"), folder / "t.parquet", s, codec=codec)
+        parquet.write_row_groups([markers_table(rec, "seq")], folder / "one.parquet", s, codec=codec)
+        groups = markers_row_groups(rec, 30)
+        parquet.write_row_groups((markers_table(rec, "seq", a, b) for a, b in groups), folder / "many.parquet", s, codec=codec)
+        parquet.write_row_groups([], folder / "none.parquet", s, codec=codec)
+        return {f.name: f.read_bytes() for f in folder.iterdir()}
+
+    in_memory = write_all(tmp_path / "memory")
+    monkeypatch.setattr(parquet, "IN_MEMORY_BYTES", -1)
+    streamed = write_all(tmp_path / "streamed")
+    assert sorted(in_memory) == ["many.parquet", "none.parquet", "one.parquet", "t.parquet"]
+    assert in_memory == streamed
+    assert pq.read_metadata(tmp_path / "memory/none.parquet").num_row_groups == 0
+    assert pq.read_metadata(tmp_path / "memory/one.parquet").num_row_groups == 1

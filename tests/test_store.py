@@ -222,3 +222,59 @@ def test_a_growing_deferred_file_starts_its_writeback_as_it_grows(tmp_path, monk
     with atomic.deferred_sync(area):
         grow(area / "staged.bin")
     assert calls == [(0, 1200), (1200, 1400)]
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self/fd"), reason="needs /proc to name fsynced files")
+def test_sync_ahead_makes_every_file_durable_before_wait_returns(tmp_path, monkeypatch):
+    """SyncAhead fsyncs what it is handed on its threads; wait() returns once all are done and raises the first failure."""
+    from grabdata.io.atomic import SyncAhead
+
+    files = [tmp_path / f"f{i}.bin" for i in range(6)]
+    for f in files:
+        f.write_bytes(b"data")
+    seen = _record_fsyncs(monkeypatch)
+    with SyncAhead(threads=3) as ahead:
+        ahead.add(files[:4])
+        ahead.add(files[4:])
+        ahead.wait()
+        assert sorted(seen) == sorted(os.path.realpath(f) for f in files)
+        ahead.add([tmp_path / "missing.bin", files[0]])
+        with pytest.raises(FileNotFoundError):
+            ahead.wait()
+        ahead.wait()  # the failure was reported once; nothing is pending
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self/fd"), reason="needs /proc to name fsynced files")
+def test_a_commit_of_files_synced_ahead_syncs_only_the_folders(tmp_path, monkeypatch):
+    """commit_many(files_synced=True): the runner made the staged files durable; the renames' folders and the manifest still are synced."""
+    from grabdata.io.atomic import atomic_write_bytes, deferred_sync
+
+    store = Store(tmp_path / "root")
+    with store.lock():
+        area = store.staging_area("test")
+        with deferred_sync(area):
+            atomic_write_bytes(area / "blobs/x=1/a.bin", b"hello")
+        seen = _record_fsyncs(monkeypatch)
+        art = Artifact(path="blobs/x=1/a.bin", table="blob", schema="blob/1", hash=hash_file(area / "blobs/x=1/a.bin"), size=5, stage="test", unit="u")
+        store.commit_many([(area, [art], None)], cleanup=False, files_synced=True)
+    root = os.path.realpath(tmp_path / "root")
+    assert os.path.join(root, "blobs/x=1/a.bin") not in seen
+    for p in ("blobs/x=1", "blobs", ""):
+        assert os.path.join(root, p).rstrip("/") in seen, (p, seen)
+    assert any(p.endswith("manifest.json") or ".manifest.json.tmp" in p for p in seen)
+    assert Store(tmp_path / "root").validate() == []
+
+
+def test_ensure_dir_makes_missing_folders_and_leaves_existing_ones(tmp_path, monkeypatch):
+    from grabdata.io.atomic import ensure_dir
+
+    ensure_dir(tmp_path / "a/b/c")
+    assert (tmp_path / "a/b/c").is_dir()
+    made = []
+    monkeypatch.setattr(os, "makedirs", lambda *a, **k: made.append(a))
+    ensure_dir(tmp_path / "a/b/c")  # exists: not even asked for
+    assert made == []
+    (tmp_path / "file").write_text("x")
+    monkeypatch.undo()
+    with pytest.raises(FileExistsError):
+        ensure_dir(tmp_path / "file")  # a file in the way is an error, not a folder

@@ -31,6 +31,7 @@ from grabdata.errors import InputError
 from grabdata.ingest.naming import infer_identity
 from grabdata.ingest.tables import analog_table, markers_row_groups, markers_table, sequence_row
 from grabdata.io import parquet
+from grabdata.io.atomic import ensure_dir
 from grabdata.io.c3d import read_c3d
 from grabdata.io.mcap import write_markers_mcap
 from grabdata.pipeline.stage import Stage, WorkUnit, register
@@ -119,7 +120,7 @@ def run_ingest(unit: WorkUnit, staging: Path, params: Mapping[str, Any]) -> tupl
     try:
         if params.get("mcap", True):
             rel = f"mcap/{seq}.mcap"
-            (staging / rel).parent.mkdir(parents=True, exist_ok=True)
+            ensure_dir((staging / rel).parent)
             times = np.arange(rec.n_frames, dtype=np.float64) / rec.rate
             write_markers_mcap(
                 staging / rel, times, rec.points, rec.labels, rec.residuals,

@@ -31,11 +31,13 @@ from collections.abc import Iterable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-__all__ = ["atomic_path", "atomic_write_bytes", "deferred_sync", "fsync_dir", "fsync_file", "fsync_paths", "start_writeback", "temp_name",
-           "WritebackPacer"]
+__all__ = ["atomic_path", "atomic_write_bytes", "deferred_sync", "ensure_dir", "fsync_dir", "fsync_file", "fsync_paths", "start_writeback", "temp_name",
+           "SyncAhead", "WritebackPacer"]
 
 # Threads fsyncing a batch of files at once (fsync_paths).
 FSYNC_THREADS = 16
+# Threads of a SyncAhead: fsyncs of files handed over one unit at a time.
+SYNC_AHEAD_THREADS = 4
 # Deferred files at least this large start their write-back when complete (start_writeback).
 WRITEBACK_BYTES = 8 << 20
 
@@ -166,6 +168,50 @@ def fsync_paths(paths: Iterable[str | os.PathLike[str]]) -> None:
         list(pool.map(_fsync_path, unique))
 
 
+class SyncAhead:
+    """fsyncs started as soon as files are complete, on background threads, and waited for all at once.
+
+    The runner hands over each finished unit's staged files while the next
+    units compute; an fsync mostly waits for the disk, so the waits overlap
+    the work instead of adding up at the commit (a folder of 50 small C3D
+    files: the commit's fsyncs of their 150 outputs took ~67 ms on their own,
+    an eighth of the whole ingest). :meth:`wait` returns once every file
+    handed over is durable, raising the first error. Usable as a context
+    manager; its threads end with it.
+    """
+
+    def __init__(self, threads: int = SYNC_AHEAD_THREADS) -> None:
+        self._threads = threads
+        self._pool: ThreadPoolExecutor | None = None
+        self._jobs: list = []
+
+    def add(self, paths: Iterable[str | os.PathLike[str]]) -> None:
+        """Start fsyncing ``paths`` (files or folders) now."""
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(self._threads, thread_name_prefix="grabdata-sync-ahead")
+        self._jobs.extend(self._pool.submit(_fsync_path, p) for p in paths)
+
+    def wait(self) -> None:
+        """Block until every path handed over so far is durable."""
+        jobs, self._jobs = self._jobs, []
+        for job in jobs:  # each waited for, so that none is still running when one raised
+            job.exception()
+        for job in jobs:
+            job.result()
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
+        self._jobs = []
+
+    def __enter__(self) -> SyncAhead:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
 def _fsync_path(p: str | os.PathLike[str]) -> None:
     """Open and fsync a file or folder; a folder whose file system refuses fsync is fine (nothing to flush there)."""
     fd = os.open(p, os.O_RDONLY)
@@ -191,6 +237,19 @@ def fsync_dir(folder: Path) -> None:
         _fsync_path(folder)
 
 
+def ensure_dir(folder: str | os.PathLike[str]) -> None:
+    """Make ``folder`` and its parents unless it exists.
+
+    Looked up first: ``mkdir`` of a folder that exists still takes its
+    parent's lock before failing, and so waits behind every file being
+    created there, which waits in turn for the journal commit of a
+    concurrent fsync (0.4 ms a call in a small-file ingest, more than its
+    Parquet encoding).
+    """
+    if not os.path.isdir(folder):
+        os.makedirs(folder, exist_ok=True)
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
     """Yield a temporary path to write; on success it replaces ``path`` atomically.
@@ -206,7 +265,7 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
             pyarrow.parquet.write_table(table, tmp)
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    ensure_dir(path.parent)
     tmp = temp_name(path)
     try:
         yield tmp

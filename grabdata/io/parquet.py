@@ -9,6 +9,7 @@ back as columns.
 from __future__ import annotations
 
 import functools
+import itertools
 import os
 from collections.abc import Iterable
 from pathlib import Path
@@ -18,7 +19,7 @@ import pyarrow.parquet as pq
 
 from grabdata import schema as schemas
 from grabdata.errors import SchemaError
-from grabdata.io.atomic import WritebackPacer, atomic_path
+from grabdata.io.atomic import WritebackPacer, atomic_path, atomic_write_bytes
 
 __all__ = ["write_table", "write_row_groups", "read_table", "read_schema_tag", "leaf_paths", "column_options", "PARQUET_OPTIONS", "ROW_GROUP_ROWS"]
 
@@ -37,6 +38,9 @@ FLOAT32_CODEC = "lz4"
 # group of 1 Mi rows encodes ~7 % faster in batches of 64 Ki, into a file of the same size
 # (pages are still cut at the 1 MiB default, checked once a batch).
 WRITE_BATCH_SIZE = 1 << 16
+# Tables of at most this many bytes (Arrow's in-memory size) are encoded into memory and
+# written with one system call (see _write_encoded); larger ones stream to the file.
+IN_MEMORY_BYTES = 64 << 20
 
 
 def leaf_paths(arrow_schema: pa.Schema) -> dict[str, list[str]]:
@@ -118,8 +122,12 @@ def write_table(table: pa.Table, path: str | os.PathLike[str], schema: schemas.S
     the file).
     """
     table = schema.validate(table, with_partition=False)
+    options = column_options(table.schema, schema, codec=codec)
+    if table.nbytes <= IN_MEMORY_BYTES:
+        _write_encoded(table, path, options)
+        return
     with atomic_path(path) as tmp:
-        pq.write_table(table, tmp, row_group_size=ROW_GROUP_ROWS, **column_options(table.schema, schema, codec=codec))
+        pq.write_table(table, tmp, row_group_size=ROW_GROUP_ROWS, **options)
 
 
 def write_row_groups(groups: Iterable[pa.Table], path: str | os.PathLike[str], schema: schemas.Schema, *,
@@ -130,27 +138,53 @@ def write_row_groups(groups: Iterable[pa.Table], path: str | os.PathLike[str], s
     next row group while this one is encoded (ingest does, on another
     thread). Each table becomes exactly one row group (at most
     :data:`ROW_GROUP_ROWS` rows); an empty iterable writes an empty file.
+    A single small group takes :func:`write_table`'s in-memory path (the
+    same bytes).
     """
-    with atomic_path(path) as tmp:
-        writer = None
-        writeback = WritebackPacer(tmp)
-        try:
-            for table in groups:
-                table = schema.validate(table, with_partition=False)
-                if table.num_rows > ROW_GROUP_ROWS:
-                    raise ValueError(f"{path}: a row group of {table.num_rows} rows; at most {ROW_GROUP_ROWS}")
-                if writer is None:
-                    writer = _writer(tmp, table, schema, codec)
-                writer.write_table(table, row_group_size=max(1, table.num_rows))
-                writeback.wrote(os.stat(tmp).st_size)
-            if writer is None:
-                writer = _writer(tmp, schema.arrow(with_partition=False).empty_table(), schema, codec)
-        finally:
-            writeback.close()
-            if writer is not None:
-                writer.close()
-            if hasattr(groups, "close"):  # a generator stopped early: let it clean up now, not at collection
-                groups.close()
+    groups = iter(groups)
+    first = next(groups, None)
+    second = next(groups, None) if first is not None else None
+    try:
+        if first is not None and second is None:
+            first = schema.validate(first, with_partition=False)
+            _check_group(first, path)
+            if first.nbytes <= IN_MEMORY_BYTES:
+                _write_encoded(first, path, column_options(first.schema, schema, codec=codec), row_group_size=max(1, first.num_rows))
+                return
+        with atomic_path(path) as tmp:
+            writer = None
+            writeback = WritebackPacer(tmp)
+            try:
+                for table in itertools.chain([t for t in (first, second) if t is not None], groups):
+                    table = schema.validate(table, with_partition=False)
+                    _check_group(table, path)
+                    if writer is None:
+                        writer = _writer(tmp, table, schema, codec)
+                    writer.write_table(table, row_group_size=max(1, table.num_rows))
+                    writeback.wrote(os.stat(tmp).st_size)
+                if writer is None:  # no groups: a file with none
+                    writer = _writer(tmp, schema.arrow(with_partition=False).empty_table(), schema, codec)
+            finally:
+                writeback.close()
+                if writer is not None:
+                    writer.close()
+    finally:
+        if hasattr(groups, "close"):  # a generator stopped early: let it clean up now, not at collection
+            groups.close()
+
+
+def _check_group(table: pa.Table, path) -> None:
+    if table.num_rows > ROW_GROUP_ROWS:
+        raise ValueError(f"{path}: a row group of {table.num_rows} rows; at most {ROW_GROUP_ROWS}")
+
+
+def _write_encoded(table: pa.Table, path, options: dict, row_group_size: int = ROW_GROUP_ROWS) -> None:
+    """Encode ``table`` into memory, then write it atomically with one write: for a small file, Arrow's own
+    file output (path resolution, opening, many small writes) cost more than the encoding (a one-row
+    ``sequences`` file: 0.7 ms through a path, 0.3 ms encoded in memory)."""
+    buf = pa.BufferOutputStream()
+    pq.write_table(table, buf, row_group_size=row_group_size, **options)
+    atomic_write_bytes(path, buf.getvalue())
 
 
 def _writer(path: Path, table: pa.Table, schema: schemas.Schema, codec: str | None) -> pq.ParquetWriter:

@@ -19,6 +19,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from grabdata import __version__
 from grabdata.errors import InputError
+from grabdata.io.atomic import SyncAhead
 from grabdata.pipeline.executors import Executor, LocalExecutor
 from grabdata.pipeline.stage import Stage, WorkUnit, get_stage, run_unit
 from grabdata.store import Store, hash_config
@@ -103,10 +104,15 @@ def run_stage(
                 TextColumn("{task.fields[last]}"),
                 disable=not progress or not todo,
                 transient=False,
-            ) as bar:
+            ) as bar, SyncAhead() as ahead:
                 task = bar.add_task(stage.name, total=len(todo), last="")
                 pending: list = []
                 last_commit = time.monotonic()
+
+                def commit() -> None:
+                    ahead.wait()
+                    store.commit_many(pending, cleanup=False, files_synced=True)
+
                 for result in executor.map_unordered(run_unit, args):
                     if result.error is not None:
                         report.failed[result.key] = result.error
@@ -117,15 +123,17 @@ def run_stage(
                             for a in result.artifacts
                         ]
                         pending.append((Path(result.staged), artifacts, (stage.name, unit.key)))
+                        # durable while the next units run, instead of all at the commit
+                        ahead.add(Path(result.staged) / a.path for a in artifacts)
                         report.ran.append(result.key)
                     if pending and time.monotonic() - last_commit >= commit_every:
-                        store.commit_many(pending, cleanup=False)
+                        commit()
                         pending, last_commit = [], time.monotonic()
                     if result.notes:
                         report.notes[result.key] = list(result.notes)
                     bar.update(task, advance=1, last=result.key)
                 if pending:
-                    store.commit_many(pending, cleanup=False)
+                    commit()
         finally:
             store.clear_staging()
     return report
