@@ -30,20 +30,28 @@ Speed: messages are hand-encoded in the protobuf wire format (the constant part
 of each message is encoded once with the official classes, in the same field
 order that ``SerializeToString`` uses, so the bytes are identical), and chunks
 are built directly rather than through ``mcap.writer.Writer.add_message``.
-Marker chunks are built with numpy for all frames of a chunk at once (see
-"vectorised marker records" below); uncompressed ones reach the file through
-``os.writev`` from views, never joined. Chunks are compressed on a small thread
-pool (zstd, lz4 and zlib.crc32 release the GIL), each independently with the
-same settings and written in order, so the bytes do not depend on the thread
-count. The records around the chunks (header, schema, channel, metadata,
-summary, footer) are written with ``mcap.records``.
+Marker chunks are packed by the optional C kernel ``_mcap_kernel`` (one call
+per chunk: every record of the chunk and its MessageIndex entries in one pass
+over the points, into one buffer reused from chunk to chunk); without it, with
+numpy for all frames of a chunk at once (see "vectorised marker records"
+below), the reference the kernel is tested against (same bytes). Uncompressed
+chunks reach the file through ``os.writev``, never joined. Chunks are
+compressed on a small thread pool (zstd, lz4 and zlib.crc32 release the GIL,
+and so does the kernel), each independently with the same settings and
+written in order, so the bytes do not depend on the thread count. The records
+around the chunks (header, schema, channel, metadata, summary, footer) are
+``mcap.records`` objects, encoded by hand to the same bytes (a small file's
+fixed cost). On 100 markers: ~0.65 ms for 600 frames, ~55 ms CPU for 60,000
+(uncompressed, no CRC, no fsync; 2-vCPU VM).
 """
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import struct
+import sys
 import threading
 import zlib
 from collections import deque
@@ -78,6 +86,11 @@ from mcap.writer import MCAP0_MAGIC
 
 from grabdata.io.atomic import WritebackPacer, fsync_dir, fsync_file
 from grabdata import __version__
+
+try:  # optional C kernel: a chunk's marker records in one pass (grabdata/io/_mcap_kernel.c)
+    from grabdata.io import _mcap_kernel
+except ImportError:  # no compiler at install time: the numpy path below
+    _mcap_kernel = None
 
 # --- schema versions -------------------------------------------------------
 # Version of the markers stream layout (point fields, topic, label record).
@@ -250,6 +263,9 @@ def _point_cloud_constant() -> bytes:
 
 
 _PC_CONSTANT = _point_cloud_constant()
+# The C kernel writes these keys and this stride as constants (its header
+# comment); it is used only while the schema still gives the same ones.
+_KERNEL_LAYOUT = _PC_TIMESTAMP == b"\x0a" and _PC_DATA == b"\x32" and POINT_STRIDE == 20
 
 
 # =============================================================================
@@ -474,9 +490,11 @@ def _chunk_bounds(record_sizes: np.ndarray, chunk_size: int) -> list[tuple[int, 
     return bounds
 
 
+@functools.lru_cache(maxsize=None)
 def _file_descriptor_set(message_class: Any) -> bytes:
     """Serialized FileDescriptorSet of `message_class` and all its imports
-    (the MCAP ``protobuf`` schema encoding), dependencies first."""
+    (the MCAP ``protobuf`` schema encoding), dependencies first; built once
+    per class and process (it never changes)."""
     fds = FileDescriptorSet()
     seen: set[str] = set()
 
@@ -517,6 +535,69 @@ def _doubles_fields(values: np.ndarray, dtype: np.dtype) -> np.ndarray:
 
 
 # =============================================================================
+# records around the chunks
+# =============================================================================
+#
+# The same bytes as ``record.write(mcap.data_stream.RecordBuilder())`` (checked
+# record by record in tests/test_mcap_kernel.py), with one struct.pack and a
+# join per record instead of a BytesIO write per field: a few dozen records
+# per file, ~0.1 ms of a small file's write.
+
+_U16, _U32, _U64 = struct.Struct("<H"), struct.Struct("<I"), struct.Struct("<Q")
+_OPCODE_LENGTH = struct.Struct("<BQ")
+
+
+def _string(value: str) -> bytes:
+    """MCAP string: u32 byte length + UTF-8."""
+    data = value.encode()
+    return _U32.pack(len(data)) + data
+
+
+def _string_map(values: Mapping[str, str]) -> bytes:
+    """MCAP map<string, string>: u32 byte length + (key, value) strings, in the dict's order."""
+    body = b"".join(_string(k) + _string(v) for k, v in values.items())
+    return _U32.pack(len(body)) + body
+
+
+def _id_map(values: Mapping[int, int]) -> bytes:
+    """MCAP map<uint16, uint64>: u32 byte length + (u16, u64) pairs, in the dict's order."""
+    return _U32.pack(10 * len(values)) + b"".join(struct.pack("<HQ", k, v) for k, v in values.items())
+
+
+_RECORD_BODIES = {
+    Header: (Opcode.HEADER, lambda r: _string(r.profile) + _string(r.library)),
+    Schema: (Opcode.SCHEMA, lambda r: _U16.pack(r.id) + _string(r.name) + _string(r.encoding) + _U32.pack(len(r.data)) + bytes(r.data)),
+    Channel: (Opcode.CHANNEL, lambda r: struct.pack("<HH", r.id, r.schema_id) + _string(r.topic) + _string(r.message_encoding)
+              + _string_map(r.metadata)),
+    Metadata: (Opcode.METADATA, lambda r: _string(r.name) + _string_map(r.metadata)),
+    MetadataIndex: (Opcode.METADATA_INDEX, lambda r: struct.pack("<QQ", r.offset, r.length) + _string(r.name)),
+    Statistics: (Opcode.STATISTICS, lambda r: struct.pack(
+        "<QHIIIIQQ", r.message_count, r.schema_count, r.channel_count, r.attachment_count, r.metadata_count, r.chunk_count,
+        r.message_start_time, r.message_end_time) + _id_map(r.channel_message_counts)),
+    ChunkIndex: (Opcode.CHUNK_INDEX, lambda r: struct.pack("<QQQQ", r.message_start_time, r.message_end_time, r.chunk_start_offset,
+                                                           r.chunk_length) + _id_map(r.message_index_offsets)
+                 + _U64.pack(r.message_index_length) + _string(r.compression) + struct.pack("<QQ", r.compressed_size, r.uncompressed_size)),
+    SummaryOffset: (Opcode.SUMMARY_OFFSET, lambda r: struct.pack("<BQQ", r.group_opcode, r.group_start, r.group_length)),
+    Footer: (Opcode.FOOTER, lambda r: struct.pack("<QQI", r.summary_start, r.summary_offset_start, r.summary_crc)),
+    DataEnd: (Opcode.DATA_END, lambda r: _U32.pack(r.data_section_crc)),
+}
+
+
+def _record_bytes(record: Any) -> bytes:
+    """An ``mcap.records`` record → its bytes (opcode, u64 length, body); other record types through mcap's RecordBuilder."""
+    encoder = _RECORD_BODIES.get(type(record))
+    if encoder is None:
+        builder = RecordBuilder()
+        record.write(builder)
+        return builder.end()
+    opcode, body = encoder[0], encoder[1](record)
+    return _OPCODE_LENGTH.pack(opcode, len(body)) + body
+
+
+_DATA_END = _record_bytes(DataEnd(data_section_crc=0))
+
+
+# =============================================================================
 # input validation
 # =============================================================================
 
@@ -526,10 +607,12 @@ def _check_times(times: Any, name: str = "times") -> np.ndarray:
     t = np.asarray(times, dtype=np.float64)
     if t.ndim != 1:
         raise ValueError(f"{name} must be (T,) float64 seconds, got shape {t.shape}")
-    if not np.all(np.isfinite(t)) or np.any(t < 0):
+    # min/max propagate NaN, which fails both comparisons: two reductions
+    # instead of isfinite, all, less and any (a fixed cost of every file)
+    if t.size and not (t.min() >= 0 and t.max() < np.inf):
         raise ValueError(f"{name} must be finite and >= 0 seconds (MCAP times are unsigned)")
     ns = np.rint(t * _NS_PER_S).astype(np.int64)
-    if np.any(np.diff(ns) < 0):
+    if (ns[1:] < ns[:-1]).any():
         raise ValueError(f"{name} must be non-decreasing")
     return ns
 
@@ -669,8 +752,7 @@ class McapSequenceWriter:
         self._time_range: tuple[int, int] | None = None
         self._metadata_count = 0
         self._chunk_count = 0
-        self._write(MCAP0_MAGIC)
-        self._write_record(Header(profile="", library=LIBRARY))
+        self._write(MCAP0_MAGIC + _record_bytes(Header(profile="", library=LIBRARY)))
 
     # --- lifecycle -------------------------------------------------------------
 
@@ -770,34 +852,60 @@ class McapSequenceWriter:
             R = np.asarray(residuals, dtype=np.float32)
             if R.shape != (T, M):
                 raise ValueError(f"residuals must be (T, M) = ({T}, {M}) float32 metres, got {R.shape}")
+        else:
+            R = None
+        channel_id = self._channel(topic, PointCloud, {SCHEMA_KEY: MARKERS_SCHEMA})
+        self.add_metadata(
+            MARKERS_METADATA_NAME,
+            {SCHEMA_KEY: MARKERS_SCHEMA, "topic": topic, LABELS_KEY: json.dumps(labels, ensure_ascii=False)},
+        )
+        if _mcap_kernel is not None and _KERNEL_LAYOUT:
+            self._write_chunks(channel_id, self._kernel_chunks(channel_id, P, R, ns), None)
+        else:
+            self._write_chunks(channel_id, *self._numpy_chunks(channel_id, P, R, ns))
+        self._count_messages(channel_id, ns)
+
+    def _kernel_chunks(self, channel_id: int, P: np.ndarray, R: np.ndarray | None, ns: np.ndarray):
+        """The marker chunks from the C kernel, one call per chunk (see _write_chunks for what is yielded).
+
+        Where chunks are written one at a time (no compression pool), each is
+        flushed before the next is packed, so one buffer serves them all: its
+        pages are touched once per stream, not once per chunk.
+        """
+        pack, T, M = _mcap_kernel.pack_chunk, ns.shape[0], P.shape[1]
+        size, constant = max(-1, min(self._chunk_size, sys.maxsize)), _PC_CONSTANT  # a Py_ssize_t, same chunks
+        shared = None if self._pooled() else np.empty(_mcap_kernel.capacity(T, M, size, len(constant)), np.uint8)
+        a = 0
+        while a < T:
+            out = shared if shared is not None else np.empty(_mcap_kernel.capacity(T - a, M, size, len(constant)), np.uint8)
+            nbytes, index, b = pack(out, P, R, ns, a, size, channel_id, constant)
+            yield memoryview(out)[:nbytes], int(ns[a]), int(ns[b - 1]), index
+            a = b
+
+    def _numpy_chunks(self, channel_id: int, P: np.ndarray, R: np.ndarray | None, ns: np.ndarray):
+        """(the marker chunks built with numpy, their count): the reference the kernel is tested against."""
+        T, M = P.shape[:2]
         # visible where x, y and z are all finite (a sum of floats is finite
-        # only if every term is; cheaper than isfinite(P).all(axis=2)).
-        visible = np.isfinite(P[..., 0] + P[..., 1] + P[..., 2])  # (T, M) bool
+        # only if every term is; cheaper than isfinite(P).all(axis=2)); inf -
+        # inf and an overflowing sum are meant, not worth a warning
+        with np.errstate(invalid="ignore", over="ignore"):
+            visible = np.isfinite(P[..., 0] + P[..., 1] + P[..., 2])  # (T, M) bool
 
         counts = visible.sum(axis=1)  # (T,) visible points per frame
         data_sizes = counts * POINT_STRIDE  # (T,) bytes of PointCloud.data
         # x, y, z of each sample as one opaque 12-byte item (fast numpy copies)
         xyz = _xyz_items(P).reshape(T, M)
-
-        channel_id = self._channel(
-            topic, PointCloud, {SCHEMA_KEY: MARKERS_SCHEMA}
-        )
-        self.add_metadata(
-            MARKERS_METADATA_NAME,
-            {SCHEMA_KEY: MARKERS_SCHEMA, "topic": topic, LABELS_KEY: json.dumps(labels, ensure_ascii=False)},
-        )
         prefixes, prefix_lengths = _point_cloud_prefixes(channel_id, ns, data_sizes)
         bounds = _chunk_bounds(prefix_lengths + data_sizes, self._chunk_size)
-        records = _RecordBlocks(xyz, None if residuals is None else R, visible, counts, prefixes, prefix_lengths,
+        records = _RecordBlocks(xyz, R, visible, counts, prefixes, prefix_lengths,
                                 max((b - a for a, b in bounds), default=0))
 
         def chunks():
             for a, b in bounds:
                 views, offsets = records(a, b)
-                yield views, ns[a:b], offsets
+                yield views, int(ns[a]), int(ns[b - 1]), _index_entries(ns[a:b], offsets)
 
-        self._write_chunks(channel_id, chunks(), len(bounds))
-        self._count_messages(channel_id, ns)
+        return chunks(), len(bounds)
 
     def write_frame_transforms(
         self,
@@ -894,9 +1002,8 @@ class McapSequenceWriter:
         self._writeback.wrote(self._offset)
 
     def _write_record(self, record: Any) -> int:
-        builder = RecordBuilder()
-        record.write(builder)
-        data = builder.end()
+        """Append an ``mcap.records`` record; returns its length in bytes."""
+        data = _record_bytes(record)
         self._write(data)
         return len(data)
 
@@ -948,10 +1055,10 @@ class McapSequenceWriter:
                 parts.extend(pieces)
                 size += _MESSAGE_HEADER.size + n
                 if size >= self._chunk_size:
-                    yield b"".join(parts), np.array(times, np.uint64), np.array(offsets, np.uint64)
+                    yield b"".join(parts), min(times), max(times), _index_entries(times, offsets)
                     parts, times, offsets, size = [], [], [], 0
             if times:
-                yield b"".join(parts), np.array(times, np.uint64), np.array(offsets, np.uint64)
+                yield b"".join(parts), min(times), max(times), _index_entries(times, offsets)
 
         self._write_chunks(channel_id, chunks(), None)
         self._count_messages(channel_id, ns)
@@ -965,33 +1072,48 @@ class McapSequenceWriter:
             self._time_range = (lo, hi)
         self._message_counts[channel_id] += int(ns.size)
 
-    def _write_chunks(self, channel_id: int, chunks: Iterable[tuple[Any, np.ndarray, np.ndarray]], count: int | None) -> None:
+    def _write_chunks(self, channel_id: int, chunks: Iterable[tuple[Any, int, int, Any]], count: int | None) -> None:
         """Compress and write chunks, in order.
 
-        chunks : iterable of (records, log_times (n,), offsets (n,)): the
-            Message records of one chunk (bytes-like, or a list of byte views
-            in order, valid as long as referenced), each
-            message's log time and its byte offset in `records`.
-        count : number of chunks if known (no thread pool for 0 or 1).
+        chunks : iterable of (records, start, end, index): the Message records
+            of one chunk (bytes-like, or a list of byte views in order, valid
+            as long as referenced), the least and greatest log time of its
+            messages, and its MessageIndex entries (bytes-like: per message
+            its log time and its offset in `records`, u64 LE each).
+        count : number of chunks if known; None: the thread pool is started
+            only once a second chunk is there (no pool for 0 or 1).
 
         With ``threads > 1``, up to `threads` chunks are compressed at once on
         a pool while the next ones are built; results are written in order.
         """
         encode = self._encode_chunk
-        if self._threads == 1 or (count is not None and count <= 1) or not (self._crc or self._compression):
-            for records, times, offsets in chunks:
-                self._write_chunk(channel_id, records, times, offsets, *encode(records))
+        if not self._pooled() or (count is not None and count <= 1):
+            for records, start, end, index in chunks:
+                self._write_chunk(channel_id, records, start, end, index, *encode(records))
+            return
+        chunks = iter(chunks)
+        first = next(chunks, None)
+        second = next(chunks, None) if first is not None else None
+        if second is None:  # at most one chunk: no pool
+            if first is not None:
+                self._write_chunk(channel_id, *first, *encode(first[0]))
             return
         with ThreadPoolExecutor(self._threads, thread_name_prefix="grabdata-mcap") as pool:
             pending: deque = deque()
-            for records, times, offsets in chunks:
-                pending.append((records, times, offsets, pool.submit(encode, records)))
+            for chunk in _chained(first, second, chunks):
+                pending.append((chunk, pool.submit(encode, chunk[0])))
                 if len(pending) > self._threads:
-                    records, times, offsets, job = pending.popleft()
-                    self._write_chunk(channel_id, records, times, offsets, *job.result())
+                    chunk, job = pending.popleft()
+                    self._write_chunk(channel_id, *chunk, *job.result())
             while pending:
-                records, times, offsets, job = pending.popleft()
-                self._write_chunk(channel_id, records, times, offsets, *job.result())
+                chunk, job = pending.popleft()
+                self._write_chunk(channel_id, *chunk, *job.result())
+
+    def _pooled(self) -> bool:
+        """Whether _write_chunks compresses (or CRCs) several chunks at once on
+        a pool (if there are several); else each chunk is written, and
+        flushed, before the next one is taken from the iterable."""
+        return self._threads > 1 and bool(self._crc or self._compression)
 
     def _encode_chunk(self, records: Any) -> tuple[int, Any]:
         """records (bytes-like, or a list of byte views) → (CRC-32 of records or 0, compressed records); thread-safe.
@@ -1003,18 +1125,16 @@ class McapSequenceWriter:
         records = _joined(records)
         return zlib.crc32(records) if self._crc else 0, self._compress(records)
 
-    def _write_chunk(
-        self, channel_id: int, records: Any, log_times: np.ndarray, offsets: np.ndarray, crc: int, compressed: Any
-    ) -> None:
+    def _write_chunk(self, channel_id: int, records: Any, start: int, end: int, index: Any, crc: int, compressed: Any) -> None:
         """One Chunk record + its MessageIndex record + a ChunkIndex entry.
 
-        records : uncompressed Message records (bytes-like or a list of byte views); log_times,
-        offsets : (n,) each message's log time and offset in `records`; crc,
+        records : uncompressed Message records (bytes-like or a list of byte
+        views); start, end : least and greatest log time; index : the
+        MessageIndex entries (bytes-like, 16 bytes per message); crc,
         compressed : from :meth:`_encode_chunk`.
         """
         uncompressed_size = _nbytes(records)
         compressed_size = _nbytes(compressed)
-        start, end = int(log_times.min()), int(log_times.max())
         name = self._compression.encode()
         body = _CHUNK_HEAD.size - _RECORD_START + 4 + len(name) + 8 + compressed_size
         chunk_offset = self._tell()
@@ -1027,14 +1147,10 @@ class McapSequenceWriter:
         else:
             self._write(compressed)
         # MessageIndex: channel u16, entries byte length u32, (log_time u64, offset u64)*
-        pairs = np.empty((len(offsets), 2), dtype="<u8")
-        pairs[:, 0] = log_times
-        pairs[:, 1] = offsets
-        message_index = _MESSAGE_INDEX_HEAD.pack(
-            Opcode.MESSAGE_INDEX, _MESSAGE_INDEX_HEAD.size - _RECORD_START + pairs.nbytes, channel_id, pairs.nbytes
-        ) + pairs.tobytes()
+        entries = memoryview(index).nbytes
         index_offset = self._tell()
-        self._write(message_index)
+        self._write(_MESSAGE_INDEX_HEAD.pack(Opcode.MESSAGE_INDEX, _MESSAGE_INDEX_HEAD.size - _RECORD_START + entries, channel_id, entries))
+        self._write(index)
         self._chunk_indexes.append(
             ChunkIndex(
                 message_start_time=start,
@@ -1042,30 +1158,35 @@ class McapSequenceWriter:
                 chunk_start_offset=chunk_offset,
                 chunk_length=_RECORD_START + body,
                 message_index_offsets={channel_id: index_offset},
-                message_index_length=len(message_index),
+                message_index_length=_MESSAGE_INDEX_HEAD.size + entries,
                 compression=self._compression,
                 compressed_size=compressed_size,
                 uncompressed_size=uncompressed_size,
             )
         )
         self._chunk_count += 1
-        self._flush()  # a chunk at a time: the pending views never hold more than one
+        # a chunk at a time: the pending views never hold more than one, and
+        # _kernel_chunks may pack the next chunk into the same buffer
+        self._flush()
 
     def _finish(self) -> None:
         """DataEnd, summary section (schemas, channels, statistics, chunk and
         metadata indexes), summary offsets, footer, closing magic."""
-        self._write_record(DataEnd(data_section_crc=0))
+        self._write(_DATA_END)
         summary_start = self._tell()
-        builder = RecordBuilder()
-        offsets: list[SummaryOffset] = []
+        parts: list[bytes] = []
+        offsets: list[bytes] = []
+        size = 0
 
-        def group(opcode: Opcode, records: list[Any]) -> None:
-            if not records:
+        def group(opcode: Opcode, records: Iterable[Any]) -> None:
+            nonlocal size
+            encoded = [_record_bytes(r) for r in records]
+            if not encoded:
                 return
-            start = builder.count
-            for r in records:
-                r.write(builder)
-            offsets.append(SummaryOffset(group_opcode=opcode, group_start=summary_start + start, group_length=builder.count - start))
+            length = sum(map(len, encoded))
+            offsets.append(_record_bytes(SummaryOffset(group_opcode=opcode, group_start=summary_start + size, group_length=length)))
+            parts.extend(encoded)
+            size += length
 
         lo, hi = self._time_range or (0, 0)
         stats = Statistics(
@@ -1079,20 +1200,33 @@ class McapSequenceWriter:
             message_end_time=hi,
             channel_message_counts=dict(self._message_counts),
         )
-        group(Opcode.SCHEMA, list(self._schemas.values()))
-        group(Opcode.CHANNEL, list(self._channels.values()))
+        group(Opcode.SCHEMA, self._schemas.values())
+        group(Opcode.CHANNEL, self._channels.values())
         group(Opcode.STATISTICS, [stats])
         group(Opcode.CHUNK_INDEX, self._chunk_indexes)
         group(Opcode.METADATA_INDEX, self._metadata_indexes)
-        summary_offset_start = summary_start + builder.count
-        for o in offsets:
-            o.write(builder)
-        summary = builder.end()
+        summary_offset_start = summary_start + size
+        summary = b"".join(parts + offsets)
         crc = zlib.crc32(summary)
         crc = zlib.crc32(struct.pack("<BQQQ", Opcode.FOOTER, 8 + 8 + 4, summary_start, summary_offset_start), crc)
         self._write(summary)
-        self._write_record(Footer(summary_start=summary_start, summary_offset_start=summary_offset_start, summary_crc=crc))
+        self._write(_record_bytes(Footer(summary_start=summary_start, summary_offset_start=summary_offset_start, summary_crc=crc)))
         self._write(MCAP0_MAGIC)
+
+
+def _index_entries(log_times: Any, offsets: Any) -> bytes:
+    """(n,) log times and (n,) record offsets → MessageIndex entries (log_time u64, offset u64 LE each)."""
+    pairs = np.empty((len(offsets), 2), dtype="<u8")
+    pairs[:, 0] = log_times
+    pairs[:, 1] = offsets
+    return pairs.tobytes()
+
+
+def _chained(*items_then_rest: Any):
+    """Yield the given items, then everything of the last argument (an iterator)."""
+    *items, rest = items_then_rest
+    yield from items
+    yield from rest
 
 
 def _joined(data: Any) -> Any:
