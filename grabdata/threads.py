@@ -19,13 +19,38 @@ from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from typing import TypeVar
 
-__all__ = ["shared_pool", "made_ahead"]
+__all__ = ["shared_pool", "made_ahead", "unit_threads", "set_unit_threads"]
 
 T = TypeVar("T")
 A = TypeVar("A")
 
 _POOLS: dict[tuple[int, str, int], ThreadPoolExecutor] = {}
 _LOCK = threading.Lock()
+# Set in a pool worker: its share of the cores (see unit_threads).
+UNIT_THREADS_ENV = "GRABDATA_UNIT_THREADS"
+
+
+def unit_threads() -> int:
+    """How many threads one work unit should keep busy: every core in the driver, a pool worker's share in a worker.
+
+    A process pool with a worker per core has the cores busy already; a unit
+    that also hands work to its own threads then only pays their hand-offs
+    (a folder of 50 small C3D files ingested ~5 % faster on 2 workers with
+    each unit on one thread). Workers learn their share from
+    :data:`UNIT_THREADS_ENV`, set by the executor (:func:`set_unit_threads`).
+    """
+    share = os.environ.get(UNIT_THREADS_ENV)
+    if share:
+        try:
+            return max(1, int(share))
+        except ValueError:
+            pass
+    return os.cpu_count() or 1
+
+
+def set_unit_threads(n: int) -> None:
+    """Tell this process (and its children) that a work unit gets ``n`` threads (see :func:`unit_threads`)."""
+    os.environ[UNIT_THREADS_ENV] = str(max(1, int(n)))
 
 
 def shared_pool(name: str, workers: int) -> ThreadPoolExecutor:

@@ -113,17 +113,25 @@ def test_ingesting_the_same_file_twice_does_nothing_the_second_time(tmp_path):
     assert {p: p.stat().st_mtime_ns for p in (tmp_path / "root").rglob("*.parquet")} == before
 
 
-def test_two_roots_from_the_same_inputs_are_byte_identical(tmp_path):
+def test_two_roots_from_the_same_inputs_are_byte_identical(tmp_path, monkeypatch):
+    """In this process (tables on their own thread), in a pool of workers, and with one thread a unit: the same bytes."""
+    from grabdata.threads import UNIT_THREADS_ENV
+
     session(tmp_path / "capture")
     ingest(tmp_path / "a", [tmp_path / "capture"])
     run_stage("ingest", Store(tmp_path / "b"), {"sources": [str(tmp_path / "capture")]}, executor=LocalExecutor(2), progress=False)
+    monkeypatch.setenv(UNIT_THREADS_ENV, "1")
+    ingest(tmp_path / "c", [tmp_path / "capture"])
 
     def files(root):
         return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file() and p.name != ".lock"}
 
-    a, b = files(tmp_path / "a"), files(tmp_path / "b")
-    assert a.keys() == b.keys() and "manifest.json" in a
-    assert all(a[k] == b[k] for k in a), [k for k in a if a[k] != b[k]]
+    a = files(tmp_path / "a")
+    assert "manifest.json" in a
+    for other in ("b", "c"):
+        b = files(tmp_path / other)
+        assert a.keys() == b.keys()
+        assert all(a[k] == b[k] for k in a), (other, [k for k in a if a[k] != b[k]])
 
 
 def test_an_interrupted_ingest_leaves_no_artifact_and_no_manifest_entry(tmp_path, monkeypatch):

@@ -86,3 +86,25 @@ def test_made_ahead_makes_a_single_item_in_the_caller_and_passes_errors_on():
     with pytest.raises(ValueError, match="bad row group"):
         list(made_ahead(make, [0, 1, 2, 3, 4], shared_pool("t-ahead", 1)))
     assert 4 not in made  # nothing was made beyond the one ahead of the failure
+
+
+def _share() -> int:
+    from grabdata.threads import unit_threads
+
+    return unit_threads()
+
+
+def test_a_pool_worker_gets_its_share_of_the_cores_and_the_driver_all_of_them(monkeypatch):
+    from grabdata.pipeline.executors import LocalExecutor
+    from grabdata.threads import UNIT_THREADS_ENV, unit_threads
+
+    monkeypatch.delenv(UNIT_THREADS_ENV, raising=False)
+    cores = os.cpu_count() or 1
+    assert unit_threads() == cores
+    shares = list(LocalExecutor(2).map_unordered(_share, [(), ()]))
+    assert shares == [max(1, cores // 2)] * 2
+    assert unit_threads() == cores  # the driver's own budget is untouched
+    monkeypatch.setenv(UNIT_THREADS_ENV, "3")
+    assert unit_threads() == 3
+    monkeypatch.setenv(UNIT_THREADS_ENV, "zero")  # garbage: ignored
+    assert unit_threads() == cores

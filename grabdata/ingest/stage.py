@@ -19,6 +19,7 @@ Parameters (``[ingest]`` in a pipeline TOML, or the ``grabdata ingest`` flags):
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -36,7 +37,7 @@ from grabdata.io.c3d import read_c3d
 from grabdata.io.mcap import write_markers_mcap
 from grabdata.pipeline.stage import Stage, WorkUnit, register
 from grabdata.store import Artifact, Store, hash_file
-from grabdata.threads import made_ahead, shared_pool
+from grabdata.threads import made_ahead, shared_pool, unit_threads
 
 __all__ = ["INGEST", "find_c3d_files", "plan_ingest"]
 
@@ -106,17 +107,23 @@ def run_ingest(unit: WorkUnit, staging: Path, params: Mapping[str, Any]) -> tupl
             parquet.write_row_groups(table, staging / rel, s, codec=codec)
         outputs.append(artifact(rel, name, s.tag))
 
+    threaded = unit_threads() > 1  # in a pool worker per core: one thread (see grabdata.threads.unit_threads)
+
     def write_tables() -> None:
         # row group by row group, the next one built on another thread while this one is encoded
         groups = markers_row_groups(rec, parquet.ROW_GROUP_ROWS)
-        table_out("markers", made_ahead(lambda g: markers_table(rec, seq, *g), groups, shared_pool("ingest-rows", 1)))
+        make = functools.partial(markers_table, rec, seq)
+        rows = made_ahead(lambda g: make(*g), groups, shared_pool("ingest-rows", 1)) if threaded else (make(*g) for g in groups)
+        table_out("markers", rows)
         analog = analog_table(rec, seq)
         if analog is not None:
             table_out("analog", analog)
 
     # Parquet encoding releases the GIL: write the tables in a thread while this
     # thread writes the MCAP, so the two overlap on a multi-core machine.
-    tables = shared_pool("ingest-tables", 1).submit(write_tables)
+    tables = shared_pool("ingest-tables", 1).submit(write_tables) if threaded else None
+    if tables is None:
+        write_tables()
     try:
         if params.get("mcap", True):
             rel = f"mcap/{seq}.mcap"
@@ -131,7 +138,8 @@ def run_ingest(unit: WorkUnit, staging: Path, params: Mapping[str, Any]) -> tupl
         # here, not before the markers: this thread finishes first (the markers file is the longest job)
         table_out("sequences", sequence_row(rec, ident, source=path.name, source_hash=unit.inputs["c3d"]))
     finally:
-        tables.result()
+        if tables is not None:
+            tables.result()
 
     artifacts = sorted(outputs, key=lambda a: a.path)  # the same order whichever thread finished first
     notes = [f"renamed label {a!r} → {b!r}" for a, b in rec.renamed] + list(rec.warnings)

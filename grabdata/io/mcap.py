@@ -86,6 +86,7 @@ from mcap.writer import MCAP0_MAGIC
 
 from grabdata.io.atomic import WritebackPacer, fsync_dir, fsync_file
 from grabdata import __version__
+from grabdata.threads import unit_threads
 
 try:  # optional C kernel: a chunk's marker records in one pass (grabdata/io/_mcap_kernel.c)
     from grabdata.io import _mcap_kernel
@@ -1301,12 +1302,12 @@ def _compressor(name: str):
 
 
 def _default_threads() -> int:
-    """min(MAX_THREADS, CPUs this process may run on)."""
+    """min(MAX_THREADS, CPUs this process may run on, a pool worker's share of them: grabdata.threads.unit_threads)."""
     try:
         cpus = len(os.sched_getaffinity(0))
     except AttributeError:  # not on Linux
         cpus = os.cpu_count() or 1
-    return max(1, min(MAX_THREADS, cpus))
+    return max(1, min(MAX_THREADS, cpus, unit_threads()))
 
 
 def write_markers_mcap(

@@ -14,6 +14,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from typing import Any, Protocol
 
 from grabdata.errors import InputError
+from grabdata.threads import set_unit_threads
 
 __all__ = ["Executor", "LocalExecutor", "RayExecutor", "make_executor", "EXECUTORS"]
 
@@ -26,8 +27,8 @@ class Executor(Protocol):
     def close(self) -> None: ...
 
 
-def _worker_init() -> None:
-    """Start of every pool worker: one torch intra-op thread, set before any torch op.
+def _worker_init(unit_threads: int = 1) -> None:
+    """Start of every pool worker: its share of the cores, and one torch intra-op thread, set before any torch op.
 
     Workers are forked from a driver whose torch (OpenMP) thread pool may already
     be running (a synthetic capture, a fit in this process); a forked child that
@@ -37,6 +38,7 @@ def _worker_init() -> None:
     A worker whose driver has not imported torch (``grabdata ingest``) does not
     import it either (~1.5 s a worker): the environment tells a later import.
     """
+    set_unit_threads(unit_threads)
     os.environ["OMP_NUM_THREADS"] = "1"
     torch = sys.modules.get("torch")
     if torch is not None:
@@ -60,7 +62,9 @@ class LocalExecutor:
             for a in args:
                 yield fn(*a)
             return
-        with ProcessPoolExecutor(max_workers=min(self.workers, len(args)), initializer=_worker_init) as pool:
+        workers = min(self.workers, len(args))
+        share = max(1, (os.cpu_count() or 1) // workers)
+        with ProcessPoolExecutor(max_workers=workers, initializer=_worker_init, initargs=(share,)) as pool:
             futures = [pool.submit(fn, *a) for a in args]
             for fut in as_completed(futures):
                 yield fut.result()
