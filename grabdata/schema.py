@@ -120,6 +120,8 @@ class Schema:
     fields: tuple[Field, ...]
     partition: tuple[str, ...] = ()
     _by_name: dict[str, Field] = field(default_factory=dict, compare=False, repr=False)
+    # arrow()'s results (pyarrow schemas are immutable): built once, not at every write's validation
+    _arrow: dict[bool, pa.Schema] = field(default_factory=dict, compare=False, repr=False)
 
     def __post_init__(self) -> None:
         self._by_name.update({f.name: f for f in self.fields})
@@ -134,10 +136,13 @@ class Schema:
         With ``with_partition=False`` the hive partition keys are left out: that is
         the schema of one file inside a partition directory.
         """
-        fields = [f.arrow for f in self.fields]
-        if with_partition:
-            fields = [pa.field(k, pa.string(), nullable=False) for k in self.partition] + fields
-        return pa.schema(fields, metadata={SCHEMA_KEY: self.tag, VERSION_KEY: __version__})
+        cached = self._arrow.get(with_partition)
+        if cached is None:
+            fields = [f.arrow for f in self.fields]
+            if with_partition:
+                fields = [pa.field(k, pa.string(), nullable=False) for k in self.partition] + fields
+            cached = self._arrow[with_partition] = pa.schema(fields, metadata={SCHEMA_KEY: self.tag, VERSION_KEY: __version__})
+        return cached
 
     def validate(self, table: pa.Table, *, with_partition: bool = False) -> pa.Table:
         """Check ``table`` against this schema and return it in the schema's column order.
