@@ -2,9 +2,12 @@
 
 The header and parameter section are parsed by `grabdata.io.c3d_params`
 (which follows py-c3d's reading rules, checked against it in the tests); this
-module reads the data block with numpy in one go and converts it with
-whole-array operations, whatever the processor format (Intel, DEC, MIPS) and
-storage (int16 × POINT:SCALE, or float when POINT:SCALE < 0).
+module reads the whole file in one go and converts the data block, whatever
+the processor format (Intel, DEC, MIPS) and storage (int16 × POINT:SCALE, or
+float when POINT:SCALE < 0), with the C kernel `grabdata.io._c3d_kernel` (one
+pass from the file's bytes) where it was built, else with whole-array numpy
+operations — the reference the kernel is tested against, bit for bit
+(tests/test_c3d_kernel.py).
 
 Conventions (see DESIGN.md): coordinates in metres, converted once from
 POINT:UNITS; a point is missing (NaN) when its residual word is negative or any
@@ -31,8 +34,14 @@ import numpy as np
 
 from grabdata.io.c3d_params import (BLOCK_BYTES, C3DError, char_strings, decode_dec, fail,
                                     float_param, frame_candidates, int_param, label_params,
-                                    manufacturer, numbers, parse_metadata, strings)
-from grabdata.threads import shared_pool
+                                    manufacturer, numbers, parse_metadata, strings,
+                                    PROCESSOR_NAMES)
+from grabdata.threads import shared_pool, unit_threads
+
+try:  # the one-pass C conversion (setup.py builds it where a compiler exists)
+    from grabdata.io import _c3d_kernel
+except ImportError:  # no compiler at install: the numpy path below does the same, slower
+    _c3d_kernel = None
 
 __all__ = ["C3DError", "C3DRecording", "read_c3d", "UNIT_TO_METRES"]
 
@@ -64,6 +73,15 @@ CHUNK_POINTS = 1 << 16
 MIN_CHUNKS_FOR_THREADS = 4
 # … with at most this many of them.
 MAX_THREADS = 8
+# Points per kernel call on big files (the kernel has no temporaries: this only
+# sets how finely the frames are shared between threads).
+KERNEL_CHUNK_POINTS = 1 << 16
+# The kernel's processor codes (those of the parameter section's 4th byte).
+PROCESSOR_CODES = {name: code for code, name in PROCESSOR_NAMES.items()}
+# What numpy's astype("<i4") gives for a float32 above int32's range (0x80000000
+# on x86-64, INT32_MAX where conversions saturate): the kernel gives the same.
+with np.errstate(all="ignore"):
+    _INT32_OF_HUGE = int(np.array([2.0 ** 31], dtype=np.float32).astype("<i4")[0])
 # Relative tolerance when checking that ANALOG:RATE is a multiple of POINT:RATE.
 RATE_RATIO_TOL = 1e-4
 # Where unresolved labels get their name: "M" + zero-based point index.
@@ -336,16 +354,17 @@ def _read(path: str) -> C3DRecording:
     if any(c != T and c not in saturated for c in frame_counts):
         notes.append(f"declared frame counts {frame_counts} disagree; the data block holds {T} frames, used {T}")
 
-    # Data block: one read, one view, whole-array conversion.
+    # Data block: one read, one view, one conversion.
     F = 4 * M + analog_used * S
-    words = _native_words(blob[data_start:data_start + T * F * word], processor, is_float).reshape(T, F)
-    points, residuals, cameras = _convert_points(words, M, abs(scale), factor, is_float)
+    points, residuals, cameras, analog_words = _convert_block(
+        blob[data_start:data_start + T * F * word], T, F, M, processor, is_float, abs(scale), factor,
+        bool(analog_used))
 
     analog = None
     analog_labels: tuple[str, ...] = ()
     analog_units: tuple[str, ...] = ()
     if analog_used:
-        analog = _convert_analog(params, words[:, 4 * M:], analog_used, S, is_float)
+        analog = _convert_analog(params, analog_words, analog_used, S, is_float)
         analog_labels = tuple((strings(params, "ANALOG:LABELS") + [""] * analog_used)[:analog_used])
         analog_units = tuple((strings(params, "ANALOG:UNITS") + [""] * analog_used)[:analog_used])
 
@@ -396,6 +415,58 @@ def _choose_layout(path, point_counts: list[int], frame_counts: list[int], analo
     return M, T
 
 
+def _convert_block(data: np.ndarray, T: int, F: int, M: int, processor: str, is_float: bool,
+                   scale_mag: float, factor: float, analog: bool, kernel=None):
+    """(T·F·word,) uint8 data block in the file's byte order → points, residuals, masks, analog words.
+
+    Returns `_convert_points`' three arrays and the (T, F − 4·M) analog words
+    as numbers numpy can read (None unless `analog`). Uses the C kernel where
+    it was built (`kernel`: the module, defaulting to `_c3d_kernel`; False
+    forces the numpy path, the reference the kernel is tested against).
+    """
+    if kernel is None:
+        kernel = _c3d_kernel
+    if not kernel:
+        words = _native_words(data, processor, is_float).reshape(T, F)
+        return (*_convert_points(words, M, scale_mag, factor, is_float), words[:, 4 * M:] if analog else None)
+    points, residuals, cameras = _kernel_points(kernel, data, T, F, M, processor, is_float, scale_mag, factor)
+    return points, residuals, cameras, _analog_words(data, T, F, M, processor, is_float) if analog else None
+
+
+def _kernel_points(kernel, data: np.ndarray, T: int, F: int, M: int, processor: str, is_float: bool,
+                   scale_mag: float, factor: float):
+    """`_convert_points` done by the C kernel from the file's bytes, in one pass (same bits).
+
+    Float words are converted in place in `data` (the analog words after each
+    frame's points are left as they are on disk), so `points` is then a
+    (T, M, 3) view of it, as on the numpy path.
+    """
+    residuals = np.empty((T, M), dtype=np.float32)
+    cameras = np.empty((T, M), dtype=np.uint8)
+    if is_float:
+        out = None
+        points = data.view(np.float32).reshape(T, F)[:, :4 * M].reshape(T, M, 4)[..., :3]
+    else:
+        out = points = np.empty((T, M, 3), dtype=np.float32)
+    coord_step = factor if is_float else factor * scale_mag
+    args = (data, out, residuals, cameras, M, F)
+    tail = (PROCESSOR_CODES[processor], is_float, coord_step, scale_mag * factor, _INT32_OF_HUGE)
+    spans = _spans(T, M, KERNEL_CHUNK_POINTS)
+    if len(spans) < MIN_CHUNKS_FOR_THREADS:
+        kernel.convert_points(*args, 0, T, *tail)
+    else:
+        _run_spans(spans, lambda a, b: kernel.convert_points(*args, a, b, *tail))
+    return points, residuals, cameras
+
+
+def _analog_words(data: np.ndarray, T: int, F: int, M: int, processor: str, is_float: bool) -> np.ndarray:
+    """The (T, F − 4·M) analog words of a block the kernel converted (they are still as on disk)."""
+    if is_float and processor == "dec":
+        return decode_dec(data.view("<u4").reshape(T, F)[:, 4 * M:])
+    order = ">" if processor == "mips" else "<"
+    return data.view(order + ("f4" if is_float else "i2")).reshape(T, F)[:, 4 * M:]
+
+
 def _native_words(data: np.ndarray, processor: str, is_float: bool) -> np.ndarray:
     """(N·word,) uint8 data block → (N,) native float32 or int16 words, in place where possible."""
     if not is_float:
@@ -412,6 +483,7 @@ def _native_words(data: np.ndarray, processor: str, is_float: bool) -> np.ndarra
 def _convert_points(words: np.ndarray, M: int, scale_mag: float, factor: float, is_float: bool):
     """(T, F) native frame words, the first 4·M of each frame the points → points, residuals, masks.
 
+    The numpy implementation (no compiler needed; the kernel's reference).
     Returns points (T, M, 3) float32 metres, residuals (T, M) float32 metres,
     camera masks (T, M) uint8; NaN / 0 where missing (4th word negative, or
     any coordinate or the 4th word not finite). Float words are converted in
@@ -427,34 +499,49 @@ def _convert_points(words: np.ndarray, M: int, scale_mag: float, factor: float, 
     coord_step = factor if is_float else factor * scale_mag  # metres per stored unit
     # The residual byte counts steps of |scale| file units: metres = byte × |scale| × factor.
     residual_step = scale_mag * factor
-    step = max(1, CHUNK_POINTS // max(M, 1))
-    spans = [(a, min(a + step, T)) for a in range(0, T, step)]
-    threads = _thread_count() if len(spans) >= MIN_CHUNKS_FOR_THREADS else 1
-
-    def convert(span):
-        a, b = span
-        _convert_chunk(words[a:b], M, points[a:b], residuals[a:b], cameras[a:b],
-                       coord_step, residual_step, is_float)
-
+    spans = _spans(T, M, CHUNK_POINTS)
     if len(spans) <= 1:  # small files: no closure, no list
         _convert_chunk(words, M, points, residuals, cameras, coord_step, residual_step, is_float)
-        return points, residuals, cameras
+    else:
+        def convert(a, b):
+            _convert_chunk(words[a:b], M, points[a:b], residuals[a:b], cameras[a:b],
+                           coord_step, residual_step, is_float)
+
+        _run_spans(spans, convert)
+    return points, residuals, cameras
+
+
+def _spans(T: int, M: int, chunk_points: int) -> list[tuple[int, int]]:
+    """Frame ranges [a, b) of about `chunk_points` points each, covering T frames."""
+    step = max(1, chunk_points // max(M, 1))
+    return [(a, min(a + step, T)) for a in range(0, T, step)]
+
+
+def _run_spans(spans: list[tuple[int, int]], convert) -> None:
+    """convert(a, b) for every span: on threads when there are enough of them, else here.
+
+    Every thread, this one too, converts every threads-th span; all of them are
+    done before this returns or raises (none writes on afterwards).
+    """
+    threads = _thread_count() if len(spans) >= MIN_CHUNKS_FOR_THREADS else 1
+    if threads <= 1:
+        for a, b in spans:
+            convert(a, b)
+        return
 
     def convert_all(share):
-        for span in share:
-            convert(span)
+        for a, b in share:
+            convert(a, b)
 
-    # every thread, this one too, converts every threads-th span (one thread: all of them, here)
     shares = [spans[k::threads] for k in range(min(threads, len(spans)))]
     rest = [_pool().submit(convert_all, share) for share in shares[1:]]
     try:
         convert_all(shares[0])
     finally:
-        for job in rest:  # all of them done before returning or raising: none writes on afterwards
+        for job in rest:
             job.exception()
     for job in rest:
         job.result()
-    return points, residuals, cameras
 
 
 def _convert_chunk(words, M: int, points, residuals, cameras, coord_step: float,
@@ -496,7 +583,8 @@ _HAVE_READV = hasattr(os, "readv")
 
 
 def _thread_count() -> int:
-    return min(os.cpu_count() or 1, MAX_THREADS)
+    """Threads for a big file's conversion: the cores this process's work unit may use (all, or a pool worker's share)."""
+    return min(unit_threads(), MAX_THREADS)
 
 
 def _pool() -> ThreadPoolExecutor:
