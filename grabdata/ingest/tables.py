@@ -11,14 +11,10 @@ import pyarrow as pa
 
 from grabdata import schema
 from grabdata.ingest.naming import SequenceIdentity
+from grabdata.io import arrow
 from grabdata.io.c3d import C3DRecording
 
 __all__ = ["markers_table", "markers_row_groups", "sequence_row", "analog_table"]
-
-
-def _dictionary(indices: np.ndarray, values: list[str]) -> pa.DictionaryArray:
-    """A dictionary array; the indices are built here in range, so Arrow's check is skipped."""
-    return pa.DictionaryArray.from_arrays(pa.array(indices, pa.int32()), pa.array(values, pa.string()), safe=False)
 
 
 def _uniques(labels: tuple[str, ...]) -> tuple[np.ndarray, list[str]]:
@@ -41,18 +37,18 @@ def markers_table(rec: C3DRecording, sequence: str, start: int = 0, stop: int | 
     model_idx, model_values = _uniques(rec.subjects)
     marker_idx, marker_values = _uniques(rec.markers)
     xyz = rec.points[start:stop].reshape(T * M, 3)
-    return pa.table(
+    return arrow.table(
         {
-            "sequence": _dictionary(np.zeros(T * M, np.int32), [sequence]),
-            "frame": frame,
-            "time": time,
-            "model": _dictionary(np.tile(model_idx, T), model_values),
-            "marker": _dictionary(np.tile(marker_idx, T), marker_values),
-            "x": np.ascontiguousarray(xyz[:, 0]),
-            "y": np.ascontiguousarray(xyz[:, 1]),
-            "z": np.ascontiguousarray(xyz[:, 2]),
-            "residual": rec.residuals[start:stop].reshape(T * M),
-            "camera_mask": rec.camera_masks[start:stop].reshape(T * M),
+            "sequence": arrow.dictionary(np.zeros(T * M, np.int32), [sequence]),
+            "frame": arrow.numeric(frame),
+            "time": arrow.numeric(time),
+            "model": arrow.dictionary(np.tile(model_idx, T), model_values),
+            "marker": arrow.dictionary(np.tile(marker_idx, T), marker_values),
+            "x": arrow.numeric(xyz[:, 0]),
+            "y": arrow.numeric(xyz[:, 1]),
+            "z": arrow.numeric(xyz[:, 2]),
+            "residual": arrow.numeric(rec.residuals[start:stop].reshape(T * M)),
+            "camera_mask": arrow.numeric(rec.camera_masks[start:stop].reshape(T * M)),
         }
     )
 
@@ -93,7 +89,8 @@ def sequence_row(rec: C3DRecording, ident: SequenceIdentity, *, source: str, sou
         "renamed_labels": [f"{a} -> {b}" for a, b in rec.renamed],
         "warnings": list(rec.warnings),
     }
-    return pa.Table.from_pylist([row], schema=schema.load("sequences").arrow(with_partition=False))
+    fields = schema.load("sequences").arrow(with_partition=False)
+    return pa.Table.from_arrays([arrow.column([row[f.name]], f.type) for f in fields], schema=fields)
 
 
 def analog_table(rec: C3DRecording, sequence: str) -> pa.Table | None:
@@ -105,13 +102,13 @@ def analog_table(rec: C3DRecording, sequence: str) -> pa.Table | None:
     channel_idx = np.arange(C, dtype=np.int32)
     units = list(rec.analog_units) + [""] * (C - len(rec.analog_units))
     unit_idx, unit_values = _uniques(tuple(units[:C]))
-    return pa.table(
+    return arrow.table(
         {
-            "sequence": _dictionary(np.zeros(S * C, np.int32), [sequence]),
-            "sample": sample,
-            "time": sample.astype(np.float64) / float(rec.analog_rate),
-            "channel": _dictionary(np.tile(channel_idx, S), list(rec.analog_labels)),
-            "value": np.ascontiguousarray(rec.analog.reshape(S * C), dtype=np.float32),
-            "unit": _dictionary(np.tile(unit_idx, S), unit_values),
+            "sequence": arrow.dictionary(np.zeros(S * C, np.int32), [sequence]),
+            "sample": arrow.numeric(sample),
+            "time": arrow.numeric(sample.astype(np.float64) / float(rec.analog_rate)),
+            "channel": arrow.dictionary(np.tile(channel_idx, S), list(rec.analog_labels)),
+            "value": arrow.numeric(np.ascontiguousarray(rec.analog.reshape(S * C), dtype=np.float32)),
+            "unit": arrow.dictionary(np.tile(unit_idx, S), unit_values),
         }
     )

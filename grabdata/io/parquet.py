@@ -19,6 +19,7 @@ import pyarrow.parquet as pq
 
 from grabdata import schema as schemas
 from grabdata.errors import SchemaError
+from grabdata.io import arrow
 from grabdata.io.atomic import WritebackPacer, atomic_path, atomic_write_bytes
 
 __all__ = ["write_table", "write_row_groups", "read_table", "read_schema_tag", "leaf_paths", "column_options", "PARQUET_OPTIONS", "ROW_GROUP_ROWS"]
@@ -56,7 +57,7 @@ def leaf_paths(arrow_schema: pa.Schema) -> dict[str, list[str]]:
 def _leaf_paths(arrow_schema: pa.Schema) -> dict[str, tuple[str, ...]]:
     # an empty file written and read back: ~0.3 ms, once per schema
     buf = pa.BufferOutputStream()
-    pq.write_table(arrow_schema.empty_table(), buf)
+    pq.write_table(arrow.empty(arrow_schema), buf)
     meta = pq.read_metadata(pa.BufferReader(buf.getvalue()))
     out: dict[str, list[str]] = {name: [] for name in arrow_schema.names}
     for i in range(meta.num_columns):
@@ -163,7 +164,7 @@ def write_row_groups(groups: Iterable[pa.Table], path: str | os.PathLike[str], s
                     writer.write_table(table, row_group_size=max(1, table.num_rows))
                     writeback.wrote(os.stat(tmp).st_size)
                 if writer is None:  # no groups: a file with none
-                    writer = _writer(tmp, schema.arrow(with_partition=False).empty_table(), schema, codec)
+                    writer = _writer(tmp, arrow.empty(schema.arrow(with_partition=False)), schema, codec)
             finally:
                 writeback.close()
                 if writer is not None:
