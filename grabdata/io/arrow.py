@@ -12,6 +12,8 @@ strings whose layout is known, so they are wrapped here as Arrow buffers
 
 from __future__ import annotations
 
+import array
+import itertools
 from collections.abc import Mapping, Sequence
 
 import numpy as np
@@ -42,9 +44,14 @@ def numeric(values: np.ndarray) -> pa.Array:
 def strings(values: Sequence[str]) -> pa.Array:
     """UTF-8 strings (none null) as an Arrow ``string`` array."""
     data = [v.encode() for v in values]
-    offsets = np.zeros(len(data) + 1, dtype=np.int32)
-    np.cumsum([len(d) for d in data], out=offsets[1:])
-    return pa.Array.from_buffers(pa.string(), len(data), [None, pa.py_buffer(offsets), pa.py_buffer(b"".join(data))])
+    return pa.Array.from_buffers(pa.string(), len(data), [None, _offsets(map(len, data)), pa.py_buffer(b"".join(data))])
+
+
+def _offsets(lengths) -> pa.Buffer:
+    """int32 offsets 0, l0, l0 + l1, … (a Python array: numpy's call overhead outweighs the few values here)."""
+    out = array.array("i", [0])
+    out.extend(itertools.accumulate(lengths))
+    return pa.py_buffer(out)
 
 
 def dictionary(indices: np.ndarray, values: Sequence[str]) -> pa.DictionaryArray:
@@ -54,9 +61,8 @@ def dictionary(indices: np.ndarray, values: Sequence[str]) -> pa.DictionaryArray
 
 def string_lists(rows: Sequence[Sequence[str]]) -> pa.ListArray:
     """A ``list<string>`` array, one list (none null) per row."""
-    offsets = np.zeros(len(rows) + 1, dtype=np.int32)
-    np.cumsum([len(r) for r in rows], out=offsets[1:])
-    return pa.ListArray.from_arrays(numeric(offsets), strings([s for r in rows for s in r]))
+    offsets = pa.Array.from_buffers(pa.int32(), len(rows) + 1, [None, _offsets(map(len, rows))])
+    return pa.ListArray.from_arrays(offsets, strings([s for r in rows for s in r]))
 
 
 def column(values: Sequence, kind: pa.DataType) -> pa.Array:
