@@ -48,6 +48,7 @@ fixed cost). On 100 markers: ~0.65 ms for 600 frames, ~55 ms CPU for 60,000
 from __future__ import annotations
 
 import functools
+import itertools
 import json
 import os
 import struct
@@ -1101,7 +1102,7 @@ class McapSequenceWriter:
             return
         with ThreadPoolExecutor(self._threads, thread_name_prefix="grabdata-mcap") as pool:
             pending: deque = deque()
-            for chunk in _chained(first, second, chunks):
+            for chunk in itertools.chain((first, second), chunks):
                 pending.append((chunk, pool.submit(encode, chunk[0])))
                 if len(pending) > self._threads:
                     chunk, job = pending.popleft()
@@ -1221,13 +1222,6 @@ def _index_entries(log_times: Any, offsets: Any) -> bytes:
     pairs[:, 0] = log_times
     pairs[:, 1] = offsets
     return pairs.tobytes()
-
-
-def _chained(*items_then_rest: Any):
-    """Yield the given items, then everything of the last argument (an iterator)."""
-    *items, rest = items_then_rest
-    yield from items
-    yield from rest
 
 
 def _joined(data: Any) -> Any:
