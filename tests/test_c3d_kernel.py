@@ -175,7 +175,7 @@ def test_threaded_spans_match_numpy(monkeypatch, storage):
     monkeypatch.setattr(c3d, "CHUNK_POINTS", 70)
     T, M, A = 97, 11, 2
     block = random_block(np.random.default_rng(7), T, M, A, "intel", storage)
-    assert len(c3d._spans(T, M, c3d.KERNEL_CHUNK_POINTS)) >= c3d.MIN_CHUNKS_FOR_THREADS
+    assert len(c3d.frame_spans(T, M, c3d.KERNEL_CHUNK_POINTS)) >= c3d.MIN_CHUNKS_FOR_THREADS
     ref, got = both_paths(block, T, M, A, "intel", storage)
     assert_same(ref, got)
 

@@ -12,7 +12,7 @@ import pyarrow as pa
 from grabdata import schema
 from grabdata.ingest.naming import SequenceIdentity
 from grabdata.io import arrow
-from grabdata.io.c3d import C3DRecording
+from grabdata.io.c3d import C3DRecording, frame_spans
 
 __all__ = ["markers_table", "markers_row_groups", "sequence_row", "analog_table"]
 
@@ -58,8 +58,7 @@ def markers_row_groups(rec: C3DRecording, rows: int) -> list[tuple[int, int]]:
 
     One ``markers`` row group each: a frame's markers never straddle two.
     """
-    step = max(1, rows // max(rec.n_markers, 1))
-    return [(a, min(a + step, rec.n_frames)) for a in range(0, rec.n_frames, step)] or [(0, 0)]
+    return frame_spans(rec.n_frames, rec.n_markers, rows) or [(0, 0)]
 
 
 def sequence_row(rec: C3DRecording, ident: SequenceIdentity, *, source: str, source_hash: str) -> pa.Table:

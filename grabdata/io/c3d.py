@@ -43,7 +43,7 @@ try:  # the one-pass C conversion (setup.py builds it where a compiler exists)
 except ImportError:  # no compiler at install: the numpy path below does the same, slower
     _c3d_kernel = None
 
-__all__ = ["C3DError", "C3DRecording", "read_c3d", "UNIT_TO_METRES"]
+__all__ = ["C3DError", "C3DRecording", "read_c3d", "frame_spans", "UNIT_TO_METRES"]
 
 # POINT:UNITS spellings (lower case, stripped) → metres per unit.
 UNIT_TO_METRES = {
@@ -451,7 +451,7 @@ def _kernel_points(kernel, data: np.ndarray, T: int, F: int, M: int, processor: 
     coord_step = factor if is_float else factor * scale_mag
     args = (data, out, residuals, cameras, M, F)
     tail = (PROCESSOR_CODES[processor], is_float, coord_step, scale_mag * factor, _INT32_OF_HUGE)
-    spans = _spans(T, M, KERNEL_CHUNK_POINTS)
+    spans = frame_spans(T, M, KERNEL_CHUNK_POINTS)
     if len(spans) < MIN_CHUNKS_FOR_THREADS:
         kernel.convert_points(*args, 0, T, *tail)
     else:
@@ -499,7 +499,7 @@ def _convert_points(words: np.ndarray, M: int, scale_mag: float, factor: float, 
     coord_step = factor if is_float else factor * scale_mag  # metres per stored unit
     # The residual byte counts steps of |scale| file units: metres = byte × |scale| × factor.
     residual_step = scale_mag * factor
-    spans = _spans(T, M, CHUNK_POINTS)
+    spans = frame_spans(T, M, CHUNK_POINTS)
     if len(spans) <= 1:  # small files: no closure, no list
         _convert_chunk(words, M, points, residuals, cameras, coord_step, residual_step, is_float)
     else:
@@ -511,8 +511,8 @@ def _convert_points(words: np.ndarray, M: int, scale_mag: float, factor: float, 
     return points, residuals, cameras
 
 
-def _spans(T: int, M: int, chunk_points: int) -> list[tuple[int, int]]:
-    """Frame ranges [a, b) of about `chunk_points` points each, covering T frames."""
+def frame_spans(T: int, M: int, chunk_points: int) -> list[tuple[int, int]]:
+    """Frame ranges [a, b) of whole frames, at most `chunk_points` points each (at least one frame), covering T frames of M points."""
     step = max(1, chunk_points // max(M, 1))
     return [(a, min(a + step, T)) for a in range(0, T, step)]
 
