@@ -122,7 +122,12 @@ def write_table(table: pa.Table, path: str | os.PathLike[str], schema: schemas.S
     markers table's run-length-encoded integer and label columns by ~1 % of
     the file).
     """
-    table = schema.validate(table, with_partition=False)
+    _write_validated(schema.validate(table, with_partition=False), path, schema, codec)
+
+
+def _write_validated(table: pa.Table, path, schema: schemas.Schema, codec: str | None) -> None:
+    """A validated table as one file: encoded in memory and written at once when small
+    (:func:`_write_encoded`), else streamed to the file."""
     options = column_options(table.schema, schema, codec=codec)
     if table.nbytes <= IN_MEMORY_BYTES:
         _write_encoded(table, path, options)
@@ -137,10 +142,11 @@ def write_row_groups(groups: Iterable[pa.Table], path: str | os.PathLike[str], s
 
     ``groups`` is consumed one table at a time, so a producer can build the
     next row group while this one is encoded (ingest does, on another
-    thread). Each table becomes exactly one row group (at most
-    :data:`ROW_GROUP_ROWS` rows); an empty iterable writes an empty file.
-    A single small group takes :func:`write_table`'s in-memory path (the
-    same bytes).
+    thread), except that the first two are taken before encoding starts: a
+    single group is written as :func:`write_table` writes it (in memory
+    when small; the same bytes). Each table becomes exactly one row group
+    (at most :data:`ROW_GROUP_ROWS` rows); an empty iterable writes an
+    empty file.
     """
     groups = iter(groups)
     first = next(groups, None)
@@ -149,9 +155,8 @@ def write_row_groups(groups: Iterable[pa.Table], path: str | os.PathLike[str], s
         if first is not None and second is None:
             first = schema.validate(first, with_partition=False)
             _check_group(first, path)
-            if first.nbytes <= IN_MEMORY_BYTES:
-                _write_encoded(first, path, column_options(first.schema, schema, codec=codec), row_group_size=max(1, first.num_rows))
-                return
+            _write_validated(first, path, schema, codec)
+            return
         with atomic_path(path) as tmp:
             writer = None
             writeback = WritebackPacer(tmp)
@@ -179,12 +184,12 @@ def _check_group(table: pa.Table, path) -> None:
         raise ValueError(f"{path}: a row group of {table.num_rows} rows; at most {ROW_GROUP_ROWS}")
 
 
-def _write_encoded(table: pa.Table, path, options: dict, row_group_size: int = ROW_GROUP_ROWS) -> None:
+def _write_encoded(table: pa.Table, path, options: dict) -> None:
     """Encode ``table`` into memory, then write it atomically with one write: for a small file, Arrow's own
     file output (path resolution, opening, many small writes) cost more than the encoding (a one-row
     ``sequences`` file: 0.7 ms through a path, 0.3 ms encoded in memory)."""
     buf = pa.BufferOutputStream()
-    pq.write_table(table, buf, row_group_size=row_group_size, **options)
+    pq.write_table(table, buf, row_group_size=ROW_GROUP_ROWS, **options)
     atomic_write_bytes(path, buf.getvalue())
 
 
