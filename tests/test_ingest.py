@@ -113,6 +113,40 @@ def test_ingesting_the_same_file_twice_does_nothing_the_second_time(tmp_path):
     assert {p: p.stat().st_mtime_ns for p in (tmp_path / "root").rglob("*.parquet")} == before
 
 
+
+def test_inputs_are_the_hashes_of_the_c3d_bytes_and_a_changed_file_is_ingested_again(tmp_path, monkeypatch):
+    """The manifest records each file's BLAKE3 (hashed by the worker as it parsed it); the plan hashes only files the
+    root already holds, and a file whose bytes changed runs again while the others are skipped."""
+    from grabdata.ingest import stage as ingest_stage
+    from grabdata.store import hash_file
+
+    session(tmp_path / "capture")
+    files = sorted((tmp_path / "capture").rglob("*.c3d"))
+    planned_hashes = []
+    real = ingest_stage.hash_file
+    monkeypatch.setattr(ingest_stage, "hash_file", lambda p: (planned_hashes.append(Path(p).name), real(p))[1])  # outputs too
+
+    def c3d_hashed():
+        return sorted(n for n in planned_hashes if n.endswith(".c3d"))
+
+    units = ingest_stage.plan_ingest(Store(tmp_path / "root"), {"sources": [str(tmp_path / "capture")]})
+    assert c3d_hashed() == [] and all(not u.inputs for u in units)  # a new root: nothing to compare against
+    ingest(tmp_path / "root", [tmp_path / "capture"])
+    assert c3d_hashed() == []  # the workers hashed the bytes they read
+    store = Store(tmp_path / "root")
+    by_unit = {infer_identity(f).sequence: hash_file(f) for f in files}
+    for a in store.artifacts().values():
+        assert a.inputs == {"c3d": by_unit[a.unit]}, a.path
+    seqs = pd.concat(pd.read_parquet(p) for p in (tmp_path / "root" / "sequences").rglob("*.parquet"))
+    assert sorted(seqs["source_hash"]) == sorted(by_unit.values())
+
+    changed = files[0]
+    write_c3d(changed, np.zeros((5, 2, 3)), ["a", "b"], RATE)
+    again = ingest(tmp_path / "root", [tmp_path / "capture"])
+    assert again.ran == [infer_identity(changed).sequence] and len(again.skipped) == 2
+    assert c3d_hashed() == sorted(f.name for f in files)  # known files: hashed at plan time, to compare
+    assert {a.inputs["c3d"] for a in Store(tmp_path / "root").find(unit=infer_identity(changed).sequence)} == {hash_file(changed)}
+
 def test_two_roots_from_the_same_inputs_are_byte_identical(tmp_path, monkeypatch):
     """In this process (tables on their own thread), in a pool of workers, and with one thread a unit: the same bytes."""
     from grabdata.threads import UNIT_THREADS_ENV

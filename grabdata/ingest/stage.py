@@ -36,7 +36,7 @@ from grabdata.io.atomic import ensure_dir
 from grabdata.io.c3d import read_c3d
 from grabdata.io.mcap import write_markers_mcap
 from grabdata.pipeline.stage import Stage, WorkUnit, register
-from grabdata.store import Artifact, Store, hash_file
+from grabdata.store import Artifact, Store, content_hasher, hash_file
 from grabdata.threads import made_ahead, shared_pool, unit_threads
 
 __all__ = ["INGEST", "find_c3d_files", "plan_ingest"]
@@ -69,6 +69,9 @@ def plan_ingest(store: Store, params: Mapping[str, Any]) -> list[WorkUnit]:
     sources = params.get("sources") or []
     if not sources:
         raise InputError("ingest needs sources: files or folders of C3D files")
+    # Only a sequence that the root has already ingested needs its file's hash now, to tell whether it is
+    # up to date; a new one runs anyway, and its worker hashes the bytes it parses (see run_ingest).
+    known = {a.unit for a in store.artifacts().values() if a.stage == "ingest"}
     units: dict[str, WorkUnit] = {}
     for path in find_c3d_files(sources):
         ident = infer_identity(path, subject=params.get("subject"), object=params.get("object"), intent=params.get("intent"))
@@ -77,7 +80,7 @@ def plan_ingest(store: Store, params: Mapping[str, Any]) -> list[WorkUnit]:
             raise InputError(f"{path} and {other} both name sequence {ident.sequence}; pass --subject or rename one")
         units[ident.sequence] = WorkUnit(
             key=ident.sequence,
-            inputs={"c3d": hash_file(path)},
+            inputs={"c3d": hash_file(path)} if ident.sequence in known else {},
             payload={"path": str(path), "identity": ident},
         )
     return [units[k] for k in sorted(units)]
@@ -87,14 +90,17 @@ def run_ingest(unit: WorkUnit, staging: Path, params: Mapping[str, Any]) -> tupl
     """Read one C3D file and write its tables (and MCAP) below ``staging``."""
     path = Path(unit.payload["path"])
     ident = unit.payload["identity"]
-    rec = read_c3d(path)
+    hasher = content_hasher()
+    rec = read_c3d(path, hasher=hasher)
+    inputs = {"c3d": hasher.hexdigest()}  # of the bytes parsed (the plan's hash, if any, was of the file then)
     seq = ident.sequence
     outputs: list[Artifact] = []
 
     def artifact(rel: str, table: str, tag: str) -> Artifact:
         # hashed by the thread that wrote it, while the other one still writes
         f = staging / rel
-        return Artifact(path=rel, table=table, schema=tag, hash=hash_file(f), size=f.stat().st_size, stage="ingest", unit=seq)
+        return Artifact(path=rel, table=table, schema=tag, hash=hash_file(f), size=f.stat().st_size, stage="ingest", unit=seq,
+                        inputs=inputs)
 
     codec = params.get("parquet_codec", PARQUET_CODEC) or None
 
@@ -136,7 +142,7 @@ def run_ingest(unit: WorkUnit, staging: Path, params: Mapping[str, Any]) -> tupl
             )
             outputs.append(artifact(rel, "markers", schema.load("markers").tag))
         # here, not before the markers: this thread finishes first (the markers file is the longest job)
-        table_out("sequences", sequence_row(rec, ident, source=path.name, source_hash=unit.inputs["c3d"]))
+        table_out("sequences", sequence_row(rec, ident, source=path.name, source_hash=inputs["c3d"]))
     finally:
         if tables is not None:
             tables.result()

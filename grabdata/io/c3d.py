@@ -212,12 +212,16 @@ def _unique_labels(raw: list[str], n: int) -> tuple[list[str], list[tuple[str, s
     return out, renamed
 
 
-def read_c3d(path) -> C3DRecording:
+def read_c3d(path, *, hasher=None) -> C3DRecording:
     """Read a C3D file (any processor, float or integer storage) into a `C3DRecording`.
 
     Parameters
     ----------
     path : str or os.PathLike
+    hasher : object with ``update(bytes-like)``, optional
+        A hash (hashlib's, blake3's) fed the file's bytes as read, before
+        anything is converted in place: the content hash of exactly what
+        was parsed, without reading the file a second time.
 
     Returns
     -------
@@ -235,7 +239,7 @@ def read_c3d(path) -> C3DRecording:
     path = os.fspath(path)
     try:
         with np.errstate(all="ignore"):  # garbage words may overflow; they stay inf / NaN
-            return _read(path)
+            return _read(path, hasher)
     except C3DError:
         raise
     except _GARBAGE_ERRORS as exc:  # a value that numpy or struct cannot take, despite the checks
@@ -274,12 +278,14 @@ def _fill(blob: np.ndarray, read_into) -> np.ndarray:
     return blob
 
 
-def _read(path: str) -> C3DRecording:
+def _read(path: str, hasher=None) -> C3DRecording:
     try:
         blob = _read_file(path)
     except OSError as exc:
         raise fail(path, f"cannot open the file ({exc.strerror or exc})",
                    "Check the path and the file's permissions") from exc
+    if hasher is not None:
+        hasher.update(blob)
     notes: list[str] = []
     params = parse_metadata(path, blob)
     header = params.header

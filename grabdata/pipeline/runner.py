@@ -8,6 +8,7 @@ ends with the same manifest as an uninterrupted run.
 
 from __future__ import annotations
 
+import os
 import time
 import tomllib
 from collections.abc import Mapping
@@ -118,13 +119,14 @@ def run_stage(
                         report.failed[result.key] = result.error
                     else:
                         unit = by_key[result.key]
+                        # the inputs a stage hashed as it read them (ingest: the C3D bytes it parsed), else the planned ones
                         artifacts = [
-                            replace(a, inputs=dict(unit.inputs), config_hash=config_hash, grabdata_version=__version__)
+                            replace(a, inputs=dict(a.inputs or unit.inputs), config_hash=config_hash, grabdata_version=__version__)
                             for a in result.artifacts
                         ]
                         pending.append((Path(result.staged), artifacts, (stage.name, unit.key)))
                         # durable while the next units run, instead of all at the commit
-                        ahead.add(Path(result.staged) / a.path for a in artifacts)
+                        ahead.add(os.path.join(result.staged, a.path) for a in artifacts)
                         report.ran.append(result.key)
                     if pending and time.monotonic() - last_commit >= commit_every:
                         commit()

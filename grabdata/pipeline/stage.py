@@ -23,9 +23,16 @@ __all__ = ["STAGES", "Stage", "UnitResult", "WorkUnit", "register", "run_unit"]
 class WorkUnit:
     """One independent piece of a stage's work (usually one sequence).
 
-    ``key`` names it in the manifest; ``inputs`` maps input names to SHA-256 hashes
+    ``key`` names it in the manifest; ``inputs`` maps input names to content hashes
     (what decides whether it must run again); ``payload`` is what the worker needs
     (picklable: paths, ids, small parameters).
+
+    A unit that the manifest knows nothing of runs whatever its inputs, so a
+    planner may leave ``inputs`` empty for it and let the worker hash what it
+    reads: artifacts that come back with ``inputs`` set keep them (the runner
+    records ``unit.inputs`` on the others). Ingest does so for new files: the
+    worker hashes the C3D bytes it parses, from memory, instead of the driver
+    reading every file once more before any work starts.
     """
 
     key: str
