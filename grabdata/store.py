@@ -40,7 +40,7 @@ from grabdata import __version__
 from grabdata.errors import StoreError
 from grabdata.io.atomic import atomic_write_bytes, ensure_dir, fsync_paths
 
-__all__ = ["Artifact", "Store", "hash_file", "hash_config", "HASH_ALGORITHM"]
+__all__ = ["Artifact", "Store", "content_hasher", "hash_file", "hash_config", "manifest_bytes", "HASH_ALGORITHM"]
 
 MANIFEST = "manifest.json"
 MANIFEST_FORMAT = "grabdata.manifest/1"
@@ -54,6 +54,11 @@ HASH_ALGORITHM = "blake3"  # content hashes of artifacts and inputs, hex
 # Smaller files stay on one thread: a folder's many small files are hashed by
 # several workers at once already, and starting threads would cost more than it saves.
 PARALLEL_HASH_BYTES = 16 << 20
+
+
+def content_hasher():
+    """A fresh hash of the manifest's algorithm: ``update(bytes)`` it, then ``hexdigest()`` equals :func:`hash_file` of those bytes."""
+    return blake3.blake3()
 
 
 def hash_file(path: str | os.PathLike[str]) -> str:
@@ -103,6 +108,19 @@ class Artifact:
             "config_hash": self.config_hash,
             "grabdata_version": self.grabdata_version,
         }
+
+
+def manifest_bytes(artifacts: dict[str, Artifact]) -> bytes:
+    """The manifest document: sorted keys, one line per artifact (diffable, and deterministic).
+
+    Each entry goes through json's C encoder (``indent`` would send the whole
+    document through the pure-Python one: ~10 ms for 150 artifacts, a tenth of
+    the driver's work in a 50-file ingest, rewritten at every commit).
+    """
+    dumps = json.JSONEncoder(sort_keys=True, separators=(", ", ": ")).encode
+    lines = [f"  {dumps(rel)}: {dumps(artifacts[rel].to_json())}" for rel in sorted(artifacts)]
+    body = "{\n" + ",\n".join(lines) + "\n }" if lines else "{}"
+    return f'{{\n "artifacts": {body},\n "format": {dumps(MANIFEST_FORMAT)},\n "hash": {dumps(HASH_ALGORITHM)}\n}}\n'.encode()
 
 
 def _safe_relpath(path: str, root: Path) -> str:
@@ -248,33 +266,46 @@ class Store:
         renames change are synced here.
         """
         current = self.artifacts()
+        by_unit: dict[tuple[str, str], list[str]] = {}
+        for rel, a in current.items():
+            by_unit.setdefault((a.stage, a.unit), []).append(rel)
+        root = os.path.normpath(self.root)
         stale: list[str] = []
         done: list[Path] = []
-        moved: list[Path] = []
+        to_sync: list[str] = []  # (strings, not Paths: pathlib was most of a 150-file commit's time)
+        folders: set[str] = set()  # every folder below which a file arrived, up to the root: their entries changed
         for staged, artifacts, replace_unit in batch:
+            source = os.fspath(staged)
             new = {_safe_relpath(a.path, self.root): a for a in artifacts}
             for rel in new:
-                if not (staged / rel).is_file():
+                if not os.path.isfile(os.path.join(source, rel)):
                     raise StoreError(f"commit of {rel!r}: the staged file is missing from {staged}")
             if replace_unit is not None:
-                stage, unit = replace_unit
-                gone = [rel for rel, a in current.items() if a.stage == stage and a.unit == unit and rel not in new]
+                gone = [rel for rel in by_unit.get(replace_unit, ()) if rel not in new and rel in current
+                        and (current[rel].stage, current[rel].unit) == replace_unit]
                 for rel in gone:
                     current.pop(rel)
                 stale.extend(gone)
-            for rel in new:
-                dest = self.root / rel
-                ensure_dir(dest.parent)
-                os.replace(staged / rel, dest)
+            for rel, a in new.items():
+                dest = os.path.join(root, rel)
+                folder = os.path.dirname(dest)
+                if folder not in folders:
+                    ensure_dir(folder)
+                os.replace(os.path.join(source, rel), dest)
                 if not files_synced:
-                    moved.append(dest)
-                moved.extend(dest.parents[: len(dest.parents) - len(self.root.parents)])  # new folders' entries too
+                    to_sync.append(dest)
+                while folder not in folders:  # a folder already in the set has its parents there too
+                    folders.add(folder)
+                    if folder == root:
+                        break
+                    folder = os.path.dirname(folder)
+                by_unit.setdefault((a.stage, a.unit), []).append(rel)
             current.update(new)
             done.append(staged)
         # Staged files were written without fsync (run_unit defers them): their
         # bytes (unless the caller synced them ahead) and the renames into the
         # root become durable together, before the manifest names them.
-        fsync_paths(moved)
+        fsync_paths(to_sync + sorted(folders))
         self._write_manifest(current)
         for rel in stale:
             if rel not in current:
@@ -284,12 +315,7 @@ class Store:
             shutil.rmtree(staged, ignore_errors=True)
 
     def _write_manifest(self, artifacts: dict[str, Artifact]) -> None:
-        doc = {
-            "format": MANIFEST_FORMAT,
-            "hash": HASH_ALGORITHM,
-            "artifacts": {rel: artifacts[rel].to_json() for rel in sorted(artifacts)},
-        }
-        atomic_write_bytes(self.manifest_path, (json.dumps(doc, indent=1, sort_keys=True) + "\n").encode())
+        atomic_write_bytes(self.manifest_path, manifest_bytes(artifacts))
 
     # --- checking ----------------------------------------------------------------------
     def validate(self, *, deep: bool = True) -> list[str]:

@@ -186,10 +186,11 @@ class SyncAhead:
         self._jobs: list = []
 
     def add(self, paths: Iterable[str | os.PathLike[str]]) -> None:
-        """Start fsyncing ``paths`` (files or folders) now."""
+        """Start fsyncing ``paths`` (files or folders) now, one after the other on one thread (a unit's few
+        files: a job per file cost the driver more in futures than the fsyncs it overlapped)."""
         if self._pool is None:
             self._pool = ThreadPoolExecutor(self._threads, thread_name_prefix="grabdata-sync-ahead")
-        self._jobs.extend(self._pool.submit(_fsync_path, p) for p in paths)
+        self._jobs.append(self._pool.submit(_fsync_all, list(paths)))
 
     def wait(self) -> None:
         """Block until every path handed over so far is durable."""
@@ -210,6 +211,11 @@ class SyncAhead:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def _fsync_all(paths: list) -> None:
+    for p in paths:
+        _fsync_path(p)
 
 
 def _fsync_path(p: str | os.PathLike[str]) -> None:
