@@ -29,6 +29,7 @@ import pyarrow as pa
 
 from grabdata import schema
 from grabdata.errors import InputError
+from grabdata.ingest import markers_parquet
 from grabdata.ingest.naming import infer_identity
 from grabdata.ingest.tables import analog_table, markers_row_groups, markers_table, sequence_row
 from grabdata.io import parquet
@@ -116,11 +117,19 @@ def run_ingest(unit: WorkUnit, staging: Path, params: Mapping[str, Any]) -> tupl
     threaded = unit_threads() > 1  # in a pool worker per core: one thread (see grabdata.threads.unit_threads)
 
     def write_tables() -> None:
-        # row group by row group, the next one built on another thread while this one is encoded
-        groups = markers_row_groups(rec, parquet.ROW_GROUP_ROWS)
-        make = functools.partial(markers_table, rec, seq)
-        rows = made_ahead(lambda g: make(*g), groups, shared_pool("ingest-rows", 1)) if threaded else (make(*g) for g in groups)
-        table_out("markers", rows)
+        if codec in markers_parquet.SUPPORTED_CODECS:
+            # encoded straight from the recording's arrays (~5x faster than building and writing an Arrow table;
+            # the same table read back: grabdata/ingest/markers_parquet.py)
+            s = schema.load("markers")
+            rel = f"{partition_dir('markers', ident)}/{seq}.parquet"
+            markers_parquet.write_markers(rec, seq, staging / rel, codec=codec)
+            outputs.append(artifact(rel, "markers", s.tag))
+        else:
+            # row group by row group, the next one built on another thread while this one is encoded
+            groups = markers_row_groups(rec, parquet.ROW_GROUP_ROWS)
+            make = functools.partial(markers_table, rec, seq)
+            rows = made_ahead(lambda g: make(*g), groups, shared_pool("ingest-rows", 1)) if threaded else (make(*g) for g in groups)
+            table_out("markers", rows)
         analog = analog_table(rec, seq)
         if analog is not None:
             table_out("analog", analog)
@@ -169,7 +178,7 @@ def _sequence_metadata(rec, ident) -> dict[str, str]:
 INGEST = register(
     Stage(
         name="ingest",
-        version=2,  # 2: markers row groups of whole frames
+        version=3,  # 2: markers row groups of whole frames; 3: markers encoded by markers_parquet (other bytes, same table)
         plan=plan_ingest,
         run=run_ingest,
         description="C3D files → sequences, markers, analog tables and MCAP streams",

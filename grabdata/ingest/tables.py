@@ -14,10 +14,10 @@ from grabdata.ingest.naming import SequenceIdentity
 from grabdata.io import arrow
 from grabdata.io.c3d import C3DRecording, frame_spans
 
-__all__ = ["markers_table", "markers_row_groups", "sequence_row", "analog_table"]
+__all__ = ["label_dictionary", "markers_table", "markers_row_groups", "sequence_row", "analog_table"]
 
 
-def _uniques(labels: tuple[str, ...]) -> tuple[np.ndarray, list[str]]:
+def label_dictionary(labels: tuple[str, ...]) -> tuple[np.ndarray, list[str]]:
     """(M,) int32 indices into the sorted distinct labels (sorted: stable dictionary bytes)."""
     values = sorted(set(labels))
     lookup = {v: i for i, v in enumerate(values)}
@@ -34,8 +34,8 @@ def markers_table(rec: C3DRecording, sequence: str, start: int = 0, stop: int | 
     T, M = max(stop - start, 0), rec.n_markers
     frame = np.repeat(np.arange(start, start + T, dtype=np.int32), M)
     time = np.repeat(np.arange(start, start + T, dtype=np.float64) / rec.rate, M)
-    model_idx, model_values = _uniques(rec.subjects)
-    marker_idx, marker_values = _uniques(rec.markers)
+    model_idx, model_values = label_dictionary(rec.subjects)
+    marker_idx, marker_values = label_dictionary(rec.markers)
     xyz = rec.points[start:stop].reshape(T * M, 3)
     return arrow.table(
         {
@@ -100,7 +100,7 @@ def analog_table(rec: C3DRecording, sequence: str) -> pa.Table | None:
     sample = np.repeat(np.arange(S, dtype=np.int64), C)
     channel_idx = np.arange(C, dtype=np.int32)
     units = list(rec.analog_units) + [""] * (C - len(rec.analog_units))
-    unit_idx, unit_values = _uniques(tuple(units[:C]))
+    unit_idx, unit_values = label_dictionary(tuple(units[:C]))
     return arrow.table(
         {
             "sequence": arrow.dictionary(np.zeros(S * C, np.int32), [sequence]),
