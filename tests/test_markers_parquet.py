@@ -26,7 +26,7 @@ from grabdata import schema
 from grabdata.errors import SchemaError
 from grabdata.ingest import markers_parquet as mp
 from grabdata.ingest.tables import markers_row_groups, markers_table
-from grabdata.io import parquet
+from grabdata.io import atomic, parquet
 from grabdata.io import parquet_encoder as pe
 from grabdata.io.c3d import C3DRecording, read_c3d
 from grabdata.io.c3d_writer import write_c3d
@@ -429,14 +429,14 @@ def test_an_interrupted_write_leaves_nothing(tmp_path, monkeypatch):
         os.write(fd, bytes(buffers[0]))
         raise OSError("disk full")
 
-    monkeypatch.setattr(mp, "_write_all", half_then_fail)
+    monkeypatch.setattr(atomic, "write_buffers", half_then_fail)
     with pytest.raises(OSError, match="disk full"):
         mp.write_markers(recording(9, 5, seed=1), SEQ, target)
     assert target.read_bytes() == before
     assert os.listdir(target.parent) == ["a.parquet"]
     monkeypatch.undo()
     fresh = tmp_path / "n" / "b.parquet"
-    monkeypatch.setattr(mp, "_write_all", half_then_fail)
+    monkeypatch.setattr(atomic, "write_buffers", half_then_fail)
     with pytest.raises(OSError):
         mp.write_markers(recording(9, 5), SEQ, fresh)
     assert os.listdir(fresh.parent) == []

@@ -20,6 +20,7 @@ from google.protobuf.timestamp_pb2 import Timestamp
 from mcap.reader import make_reader
 from mcap.stream_reader import StreamReader
 
+from grabdata.io import atomic
 from grabdata.io import mcap as gm
 
 
@@ -196,9 +197,21 @@ def test_short_writes_and_small_iov_batches_give_the_same_bytes(tmp_path, monkey
         return real(fd, keep)
 
     monkeypatch.setattr(gm.os, "writev", short)
-    monkeypatch.setattr(gm, "_IOV_MAX", 3)
+    monkeypatch.setattr(atomic, "_IOV_MAX", 3)
     assert _write_file(tmp_path / "b.mcap", gm.McapSequenceWriter, times, points, labels, residuals, **kw) == expected
     assert len(calls) > 100 and max(calls) <= 3
+
+
+@pytest.mark.parametrize("compression", ["", "zstd"])
+def test_the_hasher_sees_exactly_the_file_bytes(tmp_path, compression):
+    """A hasher handed to the writer digests the file as written (ingest records it instead of reading the file back)."""
+    from grabdata.store import content_hasher, hash_file
+
+    times, points, labels, residuals = _sequence(T=400, M=10, seed=3)
+    h = content_hasher()
+    gm.write_markers_mcap(tmp_path / "a.mcap", times, points, labels, residuals, compression=compression,
+                          sequence_metadata={"sequence": "s"}, hasher=h)
+    assert h.hexdigest() == hash_file(tmp_path / "a.mcap")
 
 
 def test_strided_points_same_bytes(tmp_path):

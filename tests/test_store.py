@@ -93,6 +93,29 @@ def test_atomic_path_leaves_nothing_when_the_writer_fails(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out.bin"]
 
 
+def test_atomic_write_buffers_survives_short_writes_and_hashes_what_it_wrote(tmp_path, monkeypatch):
+    """Buffers go out whole even when writev writes only part of them; the hasher sees exactly the file's bytes."""
+    from grabdata.io import atomic
+    from grabdata.store import content_hasher
+
+    buffers = [b"abc", memoryview(b"defghij"), bytearray(b""), b"k" * 5000, memoryview(bytes(range(256)) * 3)[7:]]
+    real = os.writev
+    calls = []
+
+    def short(fd, views):  # at most 1000 bytes a call, cut inside a buffer
+        calls.append(len(views))
+        data = b"".join(bytes(v) for v in views)[:1000]
+        return real(fd, [data])
+
+    monkeypatch.setattr(os, "writev", short)
+    h = content_hasher()
+    atomic.atomic_write_buffers(tmp_path / "f.bin", buffers, hasher=h)
+    expected = b"".join(bytes(b) for b in buffers)
+    assert (tmp_path / "f.bin").read_bytes() == expected and len(calls) > 5
+    assert h.hexdigest() == hash_file(tmp_path / "f.bin")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["f.bin"]
+
+
 def _hold_lock(root, ready, release):
     with Store(root).lock():
         ready.set()

@@ -54,7 +54,7 @@ from grabdata.errors import SchemaError
 from grabdata.ingest.tables import label_dictionary, markers_row_groups
 from grabdata.io import parquet
 from grabdata.io import parquet_encoder as pe
-from grabdata.io.atomic import atomic_path
+from grabdata.io.atomic import atomic_write_buffers
 from grabdata.io.c3d import C3DRecording
 
 __all__ = ["encode_markers", "write_markers", "SUPPORTED_CODECS", "PAGE_ROWS", "FRAME_DICTIONARY_MIN_MARKERS"]
@@ -375,33 +375,7 @@ _ALL_BYTES = np.arange(256, dtype="<i4").tobytes()  # camera_mask's dictionary w
 
 
 def write_markers(rec: C3DRecording, sequence: str, path: str | os.PathLike[str], *, codec: str | None = "lz4",
-                  row_group_rows: int = parquet.ROW_GROUP_ROWS) -> None:
-    """Encode the ``markers`` file of ``rec`` (:func:`encode_markers`) and write it atomically with one ``writev``."""
-    buffers = encode_markers(rec, sequence, row_group_rows=row_group_rows, codec=codec)
-    with atomic_path(Path(path)) as tmp:
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o666)
-        try:
-            _write_all(fd, buffers)
-        finally:
-            os.close(fd)
-
-
-try:
-    _IOV_MAX = os.sysconf("SC_IOV_MAX")
-except (AttributeError, ValueError, OSError):
-    _IOV_MAX = 1024
-
-
-def _write_all(fd: int, buffers: list) -> None:
-    """``writev`` the buffers, going on after a short write (and in batches of at most IOV_MAX)."""
-    views = [memoryview(b).cast("B") for b in buffers]
-    limit = _IOV_MAX
-    while views:
-        batch = views[:limit]
-        written = os.writev(fd, batch)
-        while batch and written >= len(batch[0]):
-            written -= len(batch[0])
-            batch.pop(0)
-            views.pop(0)
-        if written:
-            views[0] = views[0][written:]
+                  row_group_rows: int = parquet.ROW_GROUP_ROWS, hasher=None) -> None:
+    """Encode the ``markers`` file of ``rec`` (:func:`encode_markers`) and write it atomically with one ``writev``
+    (``hasher``: fed the file's bytes, see :func:`grabdata.io.atomic.atomic_write_buffers`)."""
+    atomic_write_buffers(Path(path), encode_markers(rec, sequence, row_group_rows=row_group_rows, codec=codec), hasher=hasher)

@@ -97,10 +97,12 @@ def run_ingest(unit: WorkUnit, staging: Path, params: Mapping[str, Any]) -> tupl
     seq = ident.sequence
     outputs: list[Artifact] = []
 
-    def artifact(rel: str, table: str, tag: str) -> Artifact:
-        # hashed by the thread that wrote it, while the other one still writes
+    def artifact(rel: str, table: str, tag: str, digest=None) -> Artifact:
+        # hashed by the thread that wrote it, while the other one still writes: from the bytes as they
+        # were written where the writer took a hasher (``digest``), else read back
         f = staging / rel
-        return Artifact(path=rel, table=table, schema=tag, hash=hash_file(f), size=f.stat().st_size, stage="ingest", unit=seq,
+        content = digest.hexdigest() if digest is not None else hash_file(f)
+        return Artifact(path=rel, table=table, schema=tag, hash=content, size=f.stat().st_size, stage="ingest", unit=seq,
                         inputs=inputs)
 
     codec = params.get("parquet_codec", PARQUET_CODEC) or None
@@ -122,8 +124,9 @@ def run_ingest(unit: WorkUnit, staging: Path, params: Mapping[str, Any]) -> tupl
             # the same table read back: grabdata/ingest/markers_parquet.py)
             s = schema.load("markers")
             rel = f"{partition_dir('markers', ident)}/{seq}.parquet"
-            markers_parquet.write_markers(rec, seq, staging / rel, codec=codec)
-            outputs.append(artifact(rel, "markers", s.tag))
+            digest = content_hasher()
+            markers_parquet.write_markers(rec, seq, staging / rel, codec=codec, hasher=digest)
+            outputs.append(artifact(rel, "markers", s.tag, digest))
         else:
             # row group by row group, the next one built on another thread while this one is encoded
             groups = markers_row_groups(rec, parquet.ROW_GROUP_ROWS)
@@ -144,12 +147,13 @@ def run_ingest(unit: WorkUnit, staging: Path, params: Mapping[str, Any]) -> tupl
             rel = f"mcap/{seq}.mcap"
             ensure_dir((staging / rel).parent)
             times = np.arange(rec.n_frames, dtype=np.float64) / rec.rate
+            digest = content_hasher()
             write_markers_mcap(
                 staging / rel, times, rec.points, rec.labels, rec.residuals,
                 sequence_metadata=_sequence_metadata(rec, ident), compression=params.get("mcap_compression", MCAP_COMPRESSION),
-                crc=bool(params.get("mcap_crc", MCAP_CRC)),
+                crc=bool(params.get("mcap_crc", MCAP_CRC)), hasher=digest,
             )
-            outputs.append(artifact(rel, "markers", schema.load("markers").tag))
+            outputs.append(artifact(rel, "markers", schema.load("markers").tag, digest))
         # here, not before the markers: this thread finishes first (the markers file is the longest job)
         table_out("sequences", sequence_row(rec, ident, source=path.name, source_hash=inputs["c3d"]))
     finally:

@@ -31,7 +31,7 @@ from collections.abc import Iterable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-__all__ = ["atomic_path", "atomic_write_bytes", "deferred_sync", "ensure_dir", "fsync_dir", "fsync_file", "fsync_paths", "start_writeback", "temp_name",
+__all__ = ["atomic_path", "atomic_write_buffers", "atomic_write_bytes", "write_buffers", "deferred_sync", "ensure_dir", "fsync_dir", "fsync_file", "fsync_paths", "start_writeback", "temp_name",
            "SyncAhead", "WritebackPacer"]
 
 # Threads fsyncing a batch of files at once (fsync_paths).
@@ -291,3 +291,49 @@ def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> None:
     """Write ``data`` to ``path`` atomically (see :func:`atomic_path`)."""
     with atomic_path(path) as tmp:
         tmp.write_bytes(data)
+
+
+def atomic_write_buffers(path: str | os.PathLike[str], buffers: list, *, hasher=None) -> None:
+    """Write the concatenation of ``buffers`` (bytes-likes) to ``path`` atomically, without joining them.
+
+    ``hasher`` (an object with ``update(bytes-like)``, optional) is fed the
+    same bytes in order: the caller's content hash without reading the file
+    back.
+    """
+    with atomic_path(path) as tmp:
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o666)
+        try:
+            write_buffers(fd, buffers)
+        finally:
+            os.close(fd)
+    if hasher is not None:
+        for b in buffers:
+            hasher.update(b)
+
+
+def _iov_max() -> int:
+    try:
+        return max(1, int(os.sysconf("SC_IOV_MAX")))
+    except (AttributeError, OSError, ValueError):
+        return 1024  # POSIX's minimum is 16; Linux and macOS have 1024
+
+
+_IOV_MAX = _iov_max()
+
+
+def write_buffers(fd: int, buffers: list) -> None:
+    """Write bytes-likes, in order, to an open file descriptor: one ``os.writev`` per :data:`_IOV_MAX` of them where
+    the OS has it (the pieces reach the page cache without being joined first), going on after a short write (a
+    signal, a full disk: the next call raises); elsewhere joined, then written."""
+    views = [memoryview(b).cast("B") for b in buffers]
+    if not hasattr(os, "writev"):
+        views = [memoryview(b"".join(views))]
+    while views:
+        batch = views[:_IOV_MAX]
+        written = os.writev(fd, batch) if hasattr(os, "writev") else os.write(fd, batch[0])
+        if written == 0 and any(len(v) for v in batch):
+            raise OSError(f"fd {fd}: write wrote nothing")
+        while views and written >= len(views[0]):
+            written -= len(views.pop(0))
+        if written:
+            views[0] = views[0][written:]

@@ -85,7 +85,7 @@ from mcap.records import (
 )
 from mcap.writer import MCAP0_MAGIC
 
-from grabdata.io.atomic import WritebackPacer, fsync_dir, fsync_file
+from grabdata.io.atomic import WritebackPacer, fsync_dir, fsync_file, write_buffers
 from grabdata import __version__
 from grabdata.threads import unit_threads
 
@@ -712,6 +712,10 @@ class McapSequenceWriter:
         :func:`grabdata.io.atomic.deferred_sync` folder only the write-back is
         started). ``False`` skips both, for a caller that syncs a whole
         staging folder itself before anything refers to the file.
+    hasher : object with ``update(bytes-like)``, optional
+        Fed every byte of the file, in order, as it is written (the file is
+        written front to back, never patched): the caller's content hash
+        without reading the file back.
     """
 
     def __init__(
@@ -723,6 +727,7 @@ class McapSequenceWriter:
         threads: int | None = None,
         crc: bool = True,
         durable: bool = True,
+        hasher: Any = None,
     ) -> None:
         if compression not in ("zstd", "lz4", ""):
             raise ValueError(f"compression must be 'zstd', 'lz4' or '', got {compression!r}")
@@ -738,6 +743,7 @@ class McapSequenceWriter:
         self._threads = threads
         self._crc = bool(crc)
         self._durable = bool(durable)
+        self._hasher = hasher
         self._tmp = self.path.with_name(f".{self.path.name}.tmp")
         # unbuffered: what is written is gathered in _pending and goes out with
         # os.writev, straight from the views (see _flush)
@@ -998,8 +1004,11 @@ class McapSequenceWriter:
         self._offset += nbytes
 
     def _flush(self) -> None:
-        """Write out what is pending (one os.writev for up to _IOV_MAX pieces)."""
-        _write_all(self._file, self._pending)
+        """Write out what is pending (grabdata.io.atomic.write_buffers: os.writev straight from the views)."""
+        write_buffers(self._file.fileno(), self._pending)
+        if self._hasher is not None:
+            for data in self._pending:
+                self._hasher.update(data)
         self._pending = []
         self._writeback.wrote(self._offset)
 
@@ -1234,43 +1243,6 @@ def _nbytes(data: Any) -> int:
     return sum(map(len, data)) if isinstance(data, list) else memoryview(data).nbytes
 
 
-def _iov_max() -> int:
-    try:
-        return max(1, int(os.sysconf("SC_IOV_MAX")))
-    except (AttributeError, OSError, ValueError):
-        return 1024  # POSIX's minimum is 16; Linux and macOS have 1024
-
-
-_IOV_MAX = _iov_max()
-
-
-def _write_all(file: Any, buffers: list) -> None:
-    """Write byte views, in order, to an unbuffered file (``open(..., buffering=0)``).
-
-    One ``os.writev`` per :data:`_IOV_MAX` buffers where the OS has it, so that
-    a chunk's many small views reach the page cache without being joined
-    first; a short write resumes where it stopped. Elsewhere: joined, then
-    written.
-    """
-    if not hasattr(os, "writev"):
-        view = memoryview(b"".join(buffers))
-        while view:
-            view = view[file.write(view):]
-        return
-    fd = file.fileno()
-    for i in range(0, len(buffers), _IOV_MAX):
-        batch = buffers[i : i + _IOV_MAX]
-        written = os.writev(fd, batch)
-        if written == 0 and any(map(len, batch)):
-            raise OSError(f"{file.name}: writev wrote nothing")
-        if written < sum(map(len, batch)):  # rare: a signal, a full disk (the next call raises)
-            for j, b in enumerate(batch):
-                if written < len(b):
-                    _write_all(file, [memoryview(b)[written:], *batch[j + 1:]])
-                    break
-                written -= len(b)
-
-
 def _compressor(name: str):
     """bytes-like → compressed bytes-like for an MCAP chunk compression name.
 
@@ -1315,15 +1287,16 @@ def write_markers_mcap(
     compression: str = DEFAULT_COMPRESSION,
     threads: int | None = None,
     crc: bool = True,
+    hasher: Any = None,
 ) -> None:
     """Write a markers-only MCAP file in one call.
 
     times : (T,) float64 seconds; points : (T, M, 3) float32 metres, NaN where
     occluded; labels : (M,) str; residuals : (T, M) float32 metres or None;
     sequence_metadata : flat dict of str → str/number for ``grabdata.sequence``;
-    compression, threads, crc : as for :class:`McapSequenceWriter`.
+    compression, threads, crc, hasher : as for :class:`McapSequenceWriter`.
     """
-    with McapSequenceWriter(path, compression=compression, threads=threads, crc=crc) as w:
+    with McapSequenceWriter(path, compression=compression, threads=threads, crc=crc, hasher=hasher) as w:
         w.add_metadata(SEQUENCE_METADATA_NAME, {SCHEMA_KEY: SEQUENCE_SCHEMA, **(sequence_metadata or {})})
         w.write_markers(times, points, labels, residuals)
 
