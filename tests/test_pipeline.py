@@ -187,3 +187,50 @@ def test_an_unknown_stage_names_every_built_in_one():
     with pytest.raises(KeyError) as err:
         get_stage("teleport")
     assert all(name in str(err.value) for name in BUILTIN_STAGES)
+
+
+def _square_or_fail(i):
+    import os
+
+    if i == "die":
+        os._exit(3)
+    if i == "raise":
+        raise ValueError("unit 'raise' is broken")
+    if i == "unpicklable":
+        return lambda: None
+    return i * i
+
+
+def _children():
+    import multiprocessing
+
+    return [p for p in multiprocessing.active_children() if p.name == "grabdata-worker"]
+
+
+def test_the_pool_returns_every_result_and_leaves_no_worker_behind():
+    got = sorted(LocalExecutor(2).map_unordered(_square_or_fail, [(i,) for i in range(7)]))
+    assert got == [i * i for i in range(7)] and _children() == []
+
+
+def test_a_unit_that_raises_stops_the_pool_with_the_worker_traceback():
+    with pytest.raises(ValueError, match="is broken") as info:
+        list(LocalExecutor(2).map_unordered(_square_or_fail, [(1,), ("raise",), (2,), (3,)]))
+    assert "_square_or_fail" in str(info.value.__cause__)  # where it happened, in the worker
+    assert _children() == []
+
+
+def test_a_worker_that_dies_is_reported_and_a_result_that_cannot_travel_is_an_error():
+    from grabdata.pipeline.executors import WorkerDied
+
+    with pytest.raises(WorkerDied, match="exit code 3"):
+        list(LocalExecutor(2).map_unordered(_square_or_fail, [(1,), ("die",), (2,)]))
+    with pytest.raises(RuntimeError, match="cannot be sent back"):
+        list(LocalExecutor(2).map_unordered(_square_or_fail, [(1,), ("unpicklable",)]))
+    assert _children() == []
+
+
+def test_a_caller_that_stops_early_stops_the_workers():
+    results = LocalExecutor(2).map_unordered(_square_or_fail, [(i,) for i in range(50)])
+    assert next(results) in {i * i for i in range(50)}
+    results.close()
+    assert _children() == []

@@ -7,16 +7,19 @@ and the manifest it writes is sorted, so the order never shows in the output).
 
 from __future__ import annotations
 
+import multiprocessing
 import os
+import pickle
 import sys
+import traceback
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from multiprocessing.connection import wait
 from typing import Any, Protocol
 
 from grabdata.errors import InputError
 from grabdata.threads import set_unit_threads
 
-__all__ = ["Executor", "LocalExecutor", "RayExecutor", "make_executor", "EXECUTORS"]
+__all__ = ["Executor", "LocalExecutor", "RayExecutor", "WorkerDied", "make_executor", "EXECUTORS"]
 
 
 class Executor(Protocol):
@@ -64,13 +67,115 @@ class LocalExecutor:
             return
         workers = min(self.workers, len(args))
         share = max(1, (os.cpu_count() or 1) // workers)
-        with ProcessPoolExecutor(max_workers=workers, initializer=_worker_init, initargs=(share,)) as pool:
-            futures = [pool.submit(fn, *a) for a in args]
-            for fut in as_completed(futures):
-                yield fut.result()
+        yield from _pool_map(fn, args, workers, share)
 
     def close(self) -> None:
         pass
+
+
+class WorkerDied(RuntimeError):
+    """A pool worker ended (killed, out of memory, crashed) while it ran a unit."""
+
+
+class _RemoteTraceback(Exception):
+    """The worker-side traceback of an exception re-raised in the driver (as its ``__cause__``)."""
+
+    def __str__(self) -> str:
+        return self.args[0]
+
+
+def _pool_map(fn: Callable[..., Any], args: Sequence[tuple], workers: int, share: int) -> Iterator[Any]:
+    """``fn(*a)`` for every ``a`` on ``workers`` processes, results as they finish.
+
+    Each worker holds one pipe and one task at a time, and gets the next one
+    when it sends its result: no feeder or manager threads, no futures (a
+    ``ProcessPoolExecutor`` cost the driver ~0.25 ms of CPU a task, which on a
+    2-core machine the workers lose; a 50-file ingest spent ~15 ms of the
+    driver's time in it). The first exception a task raises is re-raised here,
+    its worker-side traceback as its cause; the remaining work is dropped and
+    the workers stopped (a unit writes only into its staging folder, which the
+    runner clears).
+    """
+    ctx = multiprocessing.get_context()  # fork on Linux, as ProcessPoolExecutor's default
+    procs, pipes, idle, busy = [], [], [], {}
+    todo = iter(args)
+    try:
+        for _ in range(workers):
+            mine, theirs = ctx.Pipe()
+            proc = ctx.Process(target=_serve, args=(theirs, share), name="grabdata-worker")
+            proc.start()
+            theirs.close()
+            procs.append(proc)
+            pipes.append(mine)
+            idle.append((mine, proc))
+
+        def feed(conn, proc) -> None:
+            task = next(todo, None)
+            if task is None:
+                idle.append((conn, proc))
+            else:
+                conn.send((fn, task))
+                busy[conn] = (proc, task)
+
+        starting, idle[:] = idle[:], []
+        for conn, proc in starting:
+            feed(conn, proc)
+        while busy:
+            for conn in wait(list(busy)):
+                proc, task = busy.pop(conn)
+                try:
+                    ok, value = conn.recv()
+                except (EOFError, OSError):
+                    proc.join(1)
+                    raise WorkerDied(f"a pool worker (pid {proc.pid}) ended with exit code {proc.exitcode} while running "
+                                     f"{fn.__name__}{_brief(task)}; out of memory? try fewer workers (--workers)") from None
+                if not ok:
+                    exc, remote = value
+                    raise exc from _RemoteTraceback(remote)
+                feed(conn, proc)
+                yield value
+    finally:
+        for proc, _ in busy.values():  # stopped early (an error, or the caller stopped iterating)
+            proc.terminate()
+        for conn in pipes:  # the others wait for their next task: told to stop (and their pipes closed)
+            _send_quietly(conn, None)
+            conn.close()
+        for proc in procs:
+            proc.join()
+
+
+def _serve(conn, share: int) -> None:
+    """A pool worker: run tasks from ``conn`` until it says stop (None) or closes."""
+    _worker_init(share)
+    while True:
+        try:
+            task = conn.recv()
+        except (EOFError, OSError, KeyboardInterrupt):
+            return
+        if task is None:
+            return
+        fn, a = task
+        try:
+            reply = (True, fn(*a))
+        except BaseException as exc:  # sent back: the driver decides
+            reply = (False, (exc, traceback.format_exc()))
+        try:
+            conn.send(reply)
+        except (pickle.PicklingError, TypeError, AttributeError) as exc:  # a result or an exception that does not pickle
+            conn.send((False, (RuntimeError(f"{fn.__name__}: its {'result' if reply[0] else 'exception'} cannot be sent "
+                                            f"back from the worker ({exc})"), traceback.format_exc())))
+
+
+def _send_quietly(conn, message) -> None:
+    try:
+        conn.send(message)
+    except (OSError, ValueError):  # the worker is gone already
+        pass
+
+
+def _brief(task: tuple) -> str:
+    text = repr(task)
+    return f"({text[1:-1][:120]})" if len(text) > 2 else "()"
 
 
 class RayExecutor:
