@@ -32,7 +32,7 @@ from grabdata.errors import InputError
 from grabdata.ingest import markers_parquet
 from grabdata.ingest.naming import infer_identity
 from grabdata.ingest.tables import analog_table, markers_row_groups, markers_table, sequence_row
-from grabdata.io import parquet
+from grabdata.io import parquet, parquet_small
 from grabdata.io.atomic import ensure_dir
 from grabdata.io.c3d import read_c3d
 from grabdata.io.mcap import write_markers_mcap
@@ -116,6 +116,19 @@ def run_ingest(unit: WorkUnit, staging: Path, params: Mapping[str, Any]) -> tupl
             parquet.write_row_groups(table, staging / rel, s, codec=codec)
         outputs.append(artifact(rel, name, s.tag))
 
+    def sequences_out(table: pa.Table) -> None:
+        # one row: encoded by parquet_small (~3x less time than pyarrow's writer), which declines what it does not encode;
+        # in ``codec`` like every table here (uncompressed would save ~0.03 ms for the same size: its pages are a few bytes)
+        s = schema.load("sequences")
+        rel = f"{partition_dir('sequences', ident)}/{seq}.parquet"
+        digest = content_hasher()
+        try:
+            parquet_small.write_table(table, staging / rel, s, codec=codec, hasher=digest)
+        except parquet_small.UnsupportedTable:
+            table_out("sequences", table)
+            return
+        outputs.append(artifact(rel, "sequences", s.tag, digest))
+
     threaded = unit_threads() > 1  # in a pool worker per core: one thread (see grabdata.threads.unit_threads)
 
     def write_tables() -> None:
@@ -155,7 +168,7 @@ def run_ingest(unit: WorkUnit, staging: Path, params: Mapping[str, Any]) -> tupl
             )
             outputs.append(artifact(rel, "markers", schema.load("markers").tag, digest))
         # here, not before the markers: this thread finishes first (the markers file is the longest job)
-        table_out("sequences", sequence_row(rec, ident, source=path.name, source_hash=inputs["c3d"]))
+        sequences_out(sequence_row(rec, ident, source=path.name, source_hash=inputs["c3d"]))
     finally:
         if tables is not None:
             tables.result()
@@ -182,7 +195,7 @@ def _sequence_metadata(rec, ident) -> dict[str, str]:
 INGEST = register(
     Stage(
         name="ingest",
-        version=3,  # 2: markers row groups of whole frames; 3: markers encoded by markers_parquet (other bytes, same table)
+        version=3,  # 2: markers row groups of whole frames; 3: markers and sequences files by our encoders (other bytes, same tables)
         plan=plan_ingest,
         run=run_ingest,
         description="C3D files → sequences, markers, analog tables and MCAP streams",

@@ -15,6 +15,7 @@ polars read the files as they read pyarrow's):
   metadata (the caller supplies ``ARROW:schema`` and its own keys), one
   ``TypeDefinedOrder`` per column and the caller's ``created_by``;
 * data pages v1 (levels and values compressed together) and dictionary pages;
+  flat columns and lists of a primitive (one leaf under each top-level field);
 * per column chunk: encodings, page encoding stats, dictionary/data page
   offsets, sizes including page headers, and optional min/max statistics (the
   deprecated ``min``/``max`` fields too where the sort order is signed, as
@@ -40,8 +41,8 @@ __all__ = [
     "BOOL", "BYTE", "I16", "I32", "I64", "DOUBLE", "BINARY", "LIST", "STRUCT",
     "varint", "zigzag", "encode_struct",
     "Type", "Encoding", "PageType", "Codec", "ConvertedType", "Repetition",
-    "Column", "Page", "Compressed", "ChunkStats", "FileLayout", "Assembler", "codec_id", "rle_run", "bit_width",
-    "data_page_header", "dictionary_page_header", "statistics",
+    "Group", "Column", "Page", "Compressed", "ChunkStats", "FileLayout", "Assembler", "codec_id", "rle_run", "bit_width",
+    "levels_v1", "data_page_header", "dictionary_page_header", "statistics",
 ]
 
 # Thrift compact type ids (BOOL is written as 1 = true / 2 = false in the field header)
@@ -67,7 +68,7 @@ class Codec:  # parquet.thrift CompressionCodec
 
 
 class ConvertedType:
-    UTF8, INT_8, UINT_8 = 0, 15, 11
+    UTF8, LIST, INT_8, UINT_8 = 0, 3, 15, 11
 
 
 class Repetition:
@@ -188,6 +189,29 @@ def rle_run(count: int, value: int, width: int) -> bytes:
     return varint(count << 1) + value.to_bytes((width + 7) // 8, "little")
 
 
+def levels_v1(levels: Sequence[int], max_level: int) -> bytes:
+    """Repetition or definition levels as a data page v1 wants them: a 4-byte length, then the hybrid encoding.
+
+    Every run of equal levels becomes one RLE run (at the bit width of
+    ``max_level``); readers take any mix of RLE and bit-packed runs, and for
+    the short level sequences this is meant for (a few rows, lists of a few
+    items) runs are as small as packing.
+    """
+    width = max(1, max_level.bit_length())
+    out = bytearray(4)
+    n = len(levels)
+    i = 0
+    while i < n:
+        v = levels[i]
+        j = i + 1
+        while j < n and levels[j] == v:
+            j += 1
+        out += rle_run(j - i, v, width)
+        i = j
+    out[:4] = _struct.pack("<I", len(out) - 4)
+    return bytes(out)
+
+
 # --- the structs written for every page and column chunk, encoded directly (the generic encoder's calls per
 # field were most of a small file's Thrift time); tests check them against encode_struct
 
@@ -216,8 +240,19 @@ def dictionary_page_header(uncompressed: int, compressed: int, num_values: int, 
 
 
 def statistics(stats: "ChunkStats", signed: bool) -> bytes:
-    """Statistics{[max, min,] null_count, max_value, min_value, exact, exact}: the deprecated pair only for a signed sort order."""
+    """Statistics{[max, min,] null_count, max_value, min_value, exact, exact}: the deprecated pair only for a signed sort order.
+
+    A bound that is None is left out with its ``exact`` flag (parquet-cpp
+    writes no bounds for a chunk of nulls or NaNs only, and drops a string
+    bound longer than its statistics size limit); the deprecated pair is
+    written only when both bounds are there.
+    """
     mx, mn = stats.max, stats.min
+    if mx is None or mn is None:
+        fields = [(1, BINARY, mx), (2, BINARY, mn)] if signed and mx is not None and mn is not None else []
+        fields += [(3, I64, stats.null_count), (5, BINARY, mx), (6, BINARY, mn),
+                   (7, BOOL, True if mx is not None else None), (8, BOOL, True if mn is not None else None)]
+        return encode_struct(fields)
     parts = [b"\x18", varint(len(mx)), mx, b"\x18", varint(len(mn)), mn, b"\x16"] if signed else [b"\x36"]
     parts += [_zv(stats.null_count), b"\x28", varint(len(mx)), mx, b"\x18", varint(len(mn)), mn, b"\x11\x11\x00"]
     return b"".join(parts)
@@ -253,14 +288,31 @@ def codec_id(name: str) -> int:
 
 
 @dataclass(frozen=True)
+class Group:
+    """A group schema element above a leaf column: name, repetition and annotations (a list's outer group and
+    its repeated ``list`` group). Each group has exactly one child, the next group or the leaf."""
+
+    name: str
+    repetition: int = Repetition.REQUIRED
+    converted: int | None = None
+    logical: bytes | None = None
+
+
+@dataclass(frozen=True)
 class Column:
-    """One flat leaf column: name, physical type, repetition, annotations, codec and statistics policy.
+    """One leaf column: name, physical type, repetition, annotations, codec and statistics policy.
 
     ``logical`` is the encoded LogicalType union (``bytes``) or None;
     ``signed`` whether its sort order is signed (the deprecated min/max
     statistics fields are written only then, as parquet-cpp does);
     ``encodings`` the column chunk's encodings list (every encoding its
-    pages and levels use); ``level`` the codec's compression level or None.
+    pages and levels use); ``level`` the codec's compression level or None;
+    ``parents`` the groups above the leaf, outermost first: none for a flat
+    column; for a ``list<T>`` column its outer group (the top-level field)
+    and the repeated ``list`` group, the leaf being ``element``. Each
+    top-level field holds one leaf (no structs of several). The caller's
+    pages carry the repetition and definition levels these imply
+    (:func:`levels_v1`).
     """
 
     name: str
@@ -272,6 +324,12 @@ class Column:
     level: int | None = None
     signed: bool = True
     encodings: tuple[int, ...] = ()
+    parents: tuple[Group, ...] = ()
+
+    @property
+    def path(self) -> tuple[str, ...]:
+        """The leaf's path in the schema (``path_in_schema``)."""
+        return tuple(g.name for g in self.parents) + (self.name,)
 
 
 class Page(NamedTuple):
@@ -298,10 +356,10 @@ class Compressed(NamedTuple):
 
 @dataclass
 class ChunkStats:
-    """min/max already in PLAIN bytes (little-endian), and the null count."""
+    """min/max already in PLAIN bytes (little-endian), either None when not written, and the null count."""
 
-    min: bytes
-    max: bytes
+    min: bytes | None
+    max: bytes | None
     null_count: int = 0
 
 
@@ -319,10 +377,12 @@ class FileLayout:
 
     def __post_init__(self) -> None:
         root = [(3, I32, Repetition.REQUIRED), (4, BINARY, "schema"), (5, I32, len(self.columns))]
-        elements = [root] + [
-            [(1, I32, c.physical), (3, I32, c.repetition), (4, BINARY, c.name), (6, I32, c.converted), (10, STRUCT, c.logical)]
-            for c in self.columns
-        ]
+        elements = [root]
+        for c in self.columns:
+            elements += [[(3, I32, g.repetition), (4, BINARY, g.name), (5, I32, 1), (6, I32, g.converted), (10, STRUCT, g.logical)]
+                         for g in c.parents]
+            elements.append([(1, I32, c.physical), (3, I32, c.repetition), (4, BINARY, c.name), (6, I32, c.converted),
+                             (10, STRUCT, c.logical)])
         # FileMetaData fields 1, 2 (version, schema) ahead of num_rows and row_groups (3, 4); 5, 6, 7 after them
         self._meta_prefix = _fields([(1, I32, 2), (2, LIST, (STRUCT, elements))])
         kv = [[(1, BINARY, k), (2, BINARY, v)] for k, v in self.key_value]
@@ -330,10 +390,20 @@ class FileLayout:
         self._tail = _fields([(5, LIST, (STRUCT, kv)), (6, BINARY, self.created_by), (7, LIST, (STRUCT, orders))], 4) + b"\x00"
         # each column's constant ColumnMetaData fields 1-4 (type, encodings, path_in_schema, codec)
         self._column_prefix = [
-            b"\x26\x00\x1c" + _fields([(1, I32, c.physical), (2, LIST, (I32, list(c.encodings))), (3, LIST, (BINARY, [c.name])),
+            b"\x26\x00\x1c" + _fields([(1, I32, c.physical), (2, LIST, (I32, list(c.encodings))), (3, LIST, (BINARY, list(c.path))),
                                           (4, I32, c.codec)])
             for c in self.columns]
         self._compressors = [pa.Codec(_ARROW_CODECS[c.codec], c.level) if c.codec in _ARROW_CODECS else None for c in self.columns]
+
+
+_SINGLE_PAGE_HEAD = b"\x16"  # an i64 field right after the previous one (num_values, sizes: fields 5, 6, 7)
+_ONE_DATA_PAGE: dict[int, bytes] = {}
+
+
+def _one_data_page(encoding: int) -> bytes:
+    """encoding_stats of a chunk of one data page, and the ends of ColumnMetaData and ColumnChunk."""
+    out = _ONE_DATA_PAGE[encoding] = _list_header(1, STRUCT) + _page_encoding_stats(_DATA_PAGE, encoding, 1) + b"\x00\x00"
+    return out
 
 
 class Assembler:
@@ -428,6 +498,45 @@ class Assembler:
         for encoding, n in data_encodings:
             parts.append(_page_encoding_stats(_DATA_PAGE, encoding, n))
         parts.append(b"\x00\x00")  # ColumnMetaData and ColumnChunk end
+        self._chunks.append(b"".join(parts))
+        self._group_bytes += uncompressed
+        if i == 0:
+            self._group_start = start
+
+    def single_page(self, num_values: int, encoding: int, payload, stats: ChunkStats | None = None) -> None:
+        """One column chunk of a single data page (no dictionary), framed and appended: :meth:`column` with one page,
+        the same bytes, in a third of the time (a small table's columns are each one page of a few bytes, and the
+        general loop was most of their cost).
+
+        ``payload``: bytes-like or a list of them (levels and values), uncompressed.
+        """
+        i = len(self._chunks)
+        layout = self.layout
+        codec = layout._compressors[i]
+        if payload.__class__ is list:
+            payload = b"".join(payload)
+        elif payload.__class__ is not bytes:
+            payload = bytes(payload)
+        raw_len = len(payload)
+        if codec is None:
+            body, body_len = payload, raw_len
+        else:
+            body = codec.compress(payload)
+            body_len = body.size
+        header = data_page_header(raw_len, body_len, num_values, encoding)
+        start = self.offset
+        total = len(header) + body_len
+        self.buffers += (header, body)
+        self.offset = start + total
+        uncompressed = len(header) + raw_len
+        head = _SINGLE_PAGE_HEAD
+        if stats is not None:
+            parts = [layout._column_prefix[i], head, _zv(num_values), head, _zv(uncompressed), head, _zv(total), b"\x26", _zv(start),
+                     _HEADERS[3][STRUCT], statistics(stats, layout.columns[i].signed), _HEADERS[1][LIST]]
+        else:
+            parts = [layout._column_prefix[i], head, _zv(num_values), head, _zv(uncompressed), head, _zv(total), b"\x26", _zv(start),
+                     _HEADERS[4][LIST]]
+        parts.append(_ONE_DATA_PAGE.get(encoding) or _one_data_page(encoding))
         self._chunks.append(b"".join(parts))
         self._group_bytes += uncompressed
         if i == 0:
