@@ -201,10 +201,17 @@ def _square_or_fail(i):
     return i * i
 
 
-def _children():
+def _children(timeout=10.0):
+    """The pool's worker processes still alive, after giving them ``timeout`` s to exit (the pool does not wait)."""
     import multiprocessing
+    import time
 
-    return [p for p in multiprocessing.active_children() if p.name == "grabdata-worker"]
+    deadline = time.monotonic() + timeout
+    while True:
+        alive = [p for p in multiprocessing.active_children() if p.name == "grabdata-worker"]
+        if not alive or time.monotonic() > deadline:
+            return alive
+        time.sleep(0.01)
 
 
 def test_the_pool_returns_every_result_and_leaves_no_worker_behind():

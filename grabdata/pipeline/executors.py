@@ -97,7 +97,7 @@ def _pool_map(fn: Callable[..., Any], args: Sequence[tuple], workers: int, share
     runner clears).
     """
     ctx = multiprocessing.get_context()  # fork on Linux, as ProcessPoolExecutor's default
-    procs, pipes, idle, busy = [], [], [], {}
+    pipes, idle, busy = [], [], {}
     todo = iter(args)
     try:
         for _ in range(workers):
@@ -105,7 +105,6 @@ def _pool_map(fn: Callable[..., Any], args: Sequence[tuple], workers: int, share
             proc = ctx.Process(target=_serve, args=(theirs, share), name="grabdata-worker")
             proc.start()
             theirs.close()
-            procs.append(proc)
             pipes.append(mine)
             idle.append((mine, proc))
 
@@ -140,8 +139,9 @@ def _pool_map(fn: Callable[..., Any], args: Sequence[tuple], workers: int, share
         for conn in pipes:  # the others wait for their next task: told to stop (and their pipes closed)
             _send_quietly(conn, None)
             conn.close()
-        for proc in procs:
-            proc.join()
+        # Not joined here: a worker's exit (its address space torn down) took ~3 ms that the runner's
+        # commit would wait for; multiprocessing reaps finished children at the next process start,
+        # active_children() and interpreter exit.
 
 
 def _serve(conn, share: int) -> None:

@@ -57,8 +57,8 @@ def stage_config_hash(stage: Stage, params: Mapping[str, Any]) -> str:
     return hash_config({"stage": stage.name, "stage_version": stage.version, "params": dict(params)})
 
 
-def _up_to_date(store: Store, stage: Stage, unit: WorkUnit, config_hash: str) -> bool:
-    done = store.find(stage=stage.name, unit=unit.key)
+def _up_to_date(done: list, unit: WorkUnit, config_hash: str) -> bool:
+    """``done``: the unit's artifacts in the manifest."""
     return bool(done) and all(a.config_hash == config_hash and a.inputs == dict(unit.inputs) for a in done)
 
 
@@ -87,8 +87,12 @@ def run_stage(
         store.clear_staging()
         config_hash = stage_config_hash(stage, params)
         todo = []
+        by_unit: dict[str, list] = {}  # the manifest read once, not once a unit (a big root holds thousands of entries)
+        for a in store.artifacts().values():
+            if a.stage == stage.name:
+                by_unit.setdefault(a.unit, []).append(a)
         for unit in units:
-            if _up_to_date(store, stage, unit, config_hash):
+            if _up_to_date(by_unit.get(unit.key, []), unit, config_hash):
                 report.skipped.append(unit.key)
             else:
                 todo.append(unit)
