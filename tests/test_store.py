@@ -201,11 +201,11 @@ def test_staged_writes_defer_their_fsyncs_to_the_commit(tmp_path, monkeypatch):
 
 
 def test_large_deferred_files_start_their_writeback_early(tmp_path, monkeypatch):
-    """A deferred write of WRITEBACK_BYTES or more starts its write-back (no wait) when complete; a small one does not."""
+    """A deferred write of START_WRITEBACK_BYTES or more starts its write-back (no wait) when complete; a small one does not."""
     from grabdata.io import atomic
 
     started: list[int] = []
-    monkeypatch.setattr(atomic, "WRITEBACK_BYTES", 1000)
+    monkeypatch.setattr(atomic, "START_WRITEBACK_BYTES", 1000)
     real = atomic.start_writeback
     monkeypatch.setattr(atomic, "start_writeback", lambda fd: (started.append(os.fstat(fd).st_size), real(fd)))
     seen = _record_fsyncs(monkeypatch)
@@ -301,3 +301,68 @@ def test_ensure_dir_makes_missing_folders_and_leaves_existing_ones(tmp_path, mon
     monkeypatch.undo()
     with pytest.raises(FileExistsError):
         ensure_dir(tmp_path / "file")  # a file in the way is an error, not a folder
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self/fd"), reason="needs /proc to name fsynced files")
+def test_a_batch_is_made_durable_with_one_syncfs_and_a_few_paths_with_an_fsync_each(tmp_path, monkeypatch):
+    """fsync_paths: SYNCFS_MIN_PATHS or more paths on one file system → one syncfs and no fsync; fewer → an fsync
+    each; a missing path raises either way; without syncfs (other systems), SyncAhead fsyncs on its threads."""
+    from grabdata.io import atomic
+
+    if atomic._SYNCFS is None:
+        pytest.skip("no syncfs here")
+    files = [tmp_path / f"f{i}.bin" for i in range(atomic.SYNCFS_MIN_PATHS)]
+    for f in files:
+        f.write_bytes(b"data")
+    syncs: list[str] = []
+    real = atomic._SYNCFS
+    monkeypatch.setattr(atomic, "_SYNCFS", lambda fd: (syncs.append(os.path.realpath(f"/proc/self/fd/{fd}")), real(fd))[1])
+    seen = _record_fsyncs(monkeypatch)
+    atomic.fsync_paths(files + [tmp_path])
+    assert len(syncs) == 1 and seen == []
+    atomic.fsync_paths(files[:3])
+    assert len(syncs) == 1 and sorted(seen) == sorted(os.path.realpath(f) for f in files[:3])
+    with pytest.raises(FileNotFoundError):
+        atomic.fsync_paths(files + [tmp_path / "missing.bin"])
+    with pytest.raises(FileNotFoundError):
+        atomic.fsync_paths([tmp_path / "missing.bin"])
+
+    syncs.clear(), seen.clear()
+    with atomic.SyncAhead() as ahead:  # syncfs here: kept for wait(), synced in one go
+        ahead.add(files[:4])
+        ahead.add(files[4:] + [tmp_path])
+        assert syncs == [] and seen == []
+        ahead.wait()
+        assert len(syncs) == 1 and seen == []
+    monkeypatch.setattr(atomic, "_SYNCFS", None)  # elsewhere: fsynced ahead on the threads
+    syncs.clear()
+    with atomic.SyncAhead() as ahead:
+        ahead.add(files)
+        ahead.wait()
+    assert syncs == [] and sorted(seen) == sorted(os.path.realpath(f) for f in files)
+
+
+def test_an_ingest_commit_is_one_syncfs_and_its_large_files_start_their_writeback_when_written(tmp_path, monkeypatch):
+    """The runner's commit of many staged files: one syncfs for their bytes, and the large ones (the markers
+    Parquet, the MCAP) had their write-back started by the writer; the root validates."""
+    from grabdata.io import atomic
+    from grabdata.io.c3d_writer import write_c3d
+    from grabdata.pipeline.executors import LocalExecutor
+    from grabdata.pipeline.runner import run_stage
+
+    if atomic._SYNCFS is None or atomic._SYNC_FILE_RANGE is None:
+        pytest.skip("no syncfs / sync_file_range here")
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    for i in range(4):
+        write_c3d(tmp_path / "cap" / "s1" / f"mug_lift_{i + 1}.c3d", rng.uniform(-500, 500, (800, 20, 3)), [f"M{j}" for j in range(20)], 120.0)
+    syncs, started = [], []
+    real_sync, real_start = atomic._SYNCFS, atomic.start_writeback
+    monkeypatch.setattr(atomic, "_SYNCFS", lambda fd: (syncs.append(fd), real_sync(fd))[1])
+    monkeypatch.setattr(atomic, "start_writeback", lambda fd: (started.append(os.fstat(fd).st_size), real_start(fd)))
+    report = run_stage("ingest", Store(tmp_path / "root"), {"sources": [str(tmp_path / "cap")]}, executor=LocalExecutor(1), progress=False)
+    assert len(report.ran) == 4
+    assert len(syncs) >= 1
+    assert sum(1 for n in started if n >= atomic.START_WRITEBACK_BYTES) >= 8  # markers + MCAP of each file
+    assert Store(tmp_path / "root").validate() == []

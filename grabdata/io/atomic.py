@@ -11,12 +11,13 @@ times a small file's whole ingest, and buys nothing: a crash before the commit
 discards the staging folder anyway. Inside :func:`deferred_sync` the atomic
 writes below that folder keep their temporary name and rename but skip the
 fsyncs; the store makes a whole batch durable at once (:func:`fsync_paths`)
-before the manifest names the files. A deferred file of
-:data:`WRITEBACK_BYTES` or more has its write-back started as soon as it is
-complete (Linux ``sync_file_range``, which does not wait), so that the disk
-writes it while the stage computes its other outputs and the commit's fsync
-finds little left to do (a 100-marker, 60,000-frame ingest writes ~190 MB;
-at ~1.5 GB/s that is ~0.13 s of fsync).
+before the manifest names the files (one ``syncfs`` for a batch, where the
+OS has it). A deferred file of :data:`START_WRITEBACK_BYTES` or more has its
+write-back started as soon as it is complete (Linux ``sync_file_range``,
+which does not wait), and a growing one every :data:`WRITEBACK_BYTES`, so
+that the disk writes them while the stage computes its other outputs and the
+commit's sync finds little left to do (a 100-marker, 60,000-frame ingest
+writes ~190 MB; at ~1.5 GB/s that is ~0.13 s).
 """
 
 from __future__ import annotations
@@ -38,8 +39,14 @@ __all__ = ["atomic_path", "atomic_write_buffers", "atomic_write_bytes", "write_b
 FSYNC_THREADS = 16
 # Threads of a SyncAhead: fsyncs of files handed over one unit at a time.
 SYNC_AHEAD_THREADS = 4
-# Deferred files at least this large start their write-back when complete (start_writeback).
+# A growing deferred file starts the write-back of each this many new bytes (WritebackPacer).
 WRITEBACK_BYTES = 8 << 20
+# Deferred files at least this large start their write-back when complete (start_writeback): the
+# commit's one syncfs then finds them written (smaller ones it writes itself, at no cost worth a call).
+START_WRITEBACK_BYTES = 64 << 10
+# A batch of at least this many paths on one file system is made durable with one syncfs(2) where the
+# OS has it (fsync_paths): one journal commit and one device flush for all of them.
+SYNCFS_MIN_PATHS = 8
 
 # Folders (absolute, with a trailing separator) whose writes skip their fsyncs; see deferred_sync.
 _DEFERRED: dict[str, int] = {}
@@ -92,15 +99,32 @@ _SYNC_FILE_RANGE = _sync_file_range()
 _SYNC_FILE_RANGE_WRITE = 2  # start write-out of dirty pages, do not wait
 
 
+def _syncfs():
+    """libc's ``syncfs`` (Linux), or None."""
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        fn = libc.syncfs
+    except (OSError, AttributeError):
+        return None
+    fn.argtypes = (ctypes.c_int,)
+    fn.restype = ctypes.c_int
+    return fn
+
+
+_SYNCFS = _syncfs()
+
+
 def start_writeback(fd: int) -> None:
     """Start writing an open file's dirty pages to disk without waiting (Linux; elsewhere a no-op).
 
-    Durability still needs an fsync; this only lets the disk work while the
-    caller computes, so that the later fsync returns sooner. Files smaller than
-    :data:`WRITEBACK_BYTES` are left to the fsync alone (one more system call
-    would cost a small file more than it saves).
+    Durability still needs an fsync or syncfs; this only lets the disk work
+    while the caller computes, so that the later sync returns sooner. Files
+    smaller than :data:`START_WRITEBACK_BYTES` are left to the sync alone (one
+    more system call would cost a small file more than it saves).
     """
-    if _SYNC_FILE_RANGE is None or os.fstat(fd).st_size < WRITEBACK_BYTES:
+    if _SYNC_FILE_RANGE is None or os.fstat(fd).st_size < START_WRITEBACK_BYTES:
         return
     _SYNC_FILE_RANGE(fd, 0, 0, _SYNC_FILE_RANGE_WRITE)  # a failure only means no head start
 
@@ -150,22 +174,41 @@ def fsync_file(fh) -> None:
 
 
 def fsync_paths(paths: Iterable[str | os.PathLike[str]]) -> None:
-    """fsync many files and folders at once (a folder's fsync makes the renames into it durable).
+    """Make many files and folders durable at once (a folder's fsync makes the renames into it durable).
 
-    The fsyncs run on a small thread pool: concurrent fsyncs share the file
-    system's journal commits, so a batch of N small files costs a few commits
-    rather than N (~0.3 ms a file here against ~0.7 ms one by one). Precise,
-    unlike ``syncfs``, which also waits for every other process's dirty data.
+    A batch of :data:`SYNCFS_MIN_PATHS` or more on one file system takes one
+    ``syncfs`` (Linux): every fsync is a journal commit and a device cache
+    flush of its own, ~0.13 ms of CPU each on this VM whatever the file's size
+    (150 files of a 50-file ingest: ~25 ms, a seventh of the whole run, and
+    the workers slowed beside it); one syncfs commits and flushes them all.
+    It also writes out other processes' dirty data on that file system, which
+    the writers make small for ours by starting each file's write-back when it
+    is complete (:func:`start_writeback`). Otherwise, and where syncfs fails,
+    an fsync each, on a small thread pool: concurrent fsyncs share the
+    journal's commits (~0.3 ms a file here against ~0.7 ms one by one). A
+    missing path raises FileNotFoundError either way.
     """
     unique = sorted({os.fspath(p) for p in paths})
     if not unique:
         return
-
+    if len(unique) >= SYNCFS_MIN_PATHS and _SYNCFS is not None and _syncfs_all(unique):
+        return
     if len(unique) == 1:
         _fsync_path(unique[0])
         return
     with ThreadPoolExecutor(min(FSYNC_THREADS, len(unique)), thread_name_prefix="grabdata-fsync") as pool:
         list(pool.map(_fsync_path, unique))
+
+
+def _syncfs_all(paths: list[str]) -> bool:
+    """One syncfs of the file system holding every one of ``paths``; False when they span several or it failed."""
+    if len({os.stat(p).st_dev for p in paths}) != 1:
+        return False
+    fd = os.open(paths[0], os.O_RDONLY)
+    try:
+        return _SYNCFS(fd) == 0
+    finally:
+        os.close(fd)
 
 
 class SyncAhead:
@@ -184,16 +227,27 @@ class SyncAhead:
         self._threads = threads
         self._pool: ThreadPoolExecutor | None = None
         self._jobs: list = []
+        self._batch: list[str] = []
 
     def add(self, paths: Iterable[str | os.PathLike[str]]) -> None:
         """Start fsyncing ``paths`` (files or folders) now, one after the other on one thread (a unit's few
-        files: a job per file cost the driver more in futures than the fsyncs it overlapped)."""
+        files: a job per file cost the driver more in futures than the fsyncs it overlapped).
+
+        Where the OS has syncfs they are kept for :meth:`wait` instead, which
+        makes them durable with one (see :func:`fsync_paths`): the writers
+        started their write-back already, so nothing is left to overlap.
+        """
+        if _SYNCFS is not None:
+            self._batch.extend(os.fspath(p) for p in paths)
+            return
         if self._pool is None:
             self._pool = ThreadPoolExecutor(self._threads, thread_name_prefix="grabdata-sync-ahead")
         self._jobs.append(self._pool.submit(_fsync_all, list(paths)))
 
     def wait(self) -> None:
         """Block until every path handed over so far is durable."""
+        batch, self._batch = self._batch, []
+        fsync_paths(batch)
         jobs, self._jobs = self._jobs, []
         for job in jobs:  # each waited for, so that none is still running when one raised
             job.exception()
@@ -205,6 +259,7 @@ class SyncAhead:
             self._pool.shutdown(wait=True)
             self._pool = None
         self._jobs = []
+        self._batch = []
 
     def __enter__(self) -> SyncAhead:
         return self
@@ -276,7 +331,7 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
     try:
         yield tmp
         deferred = _deferred(path)
-        if not deferred or tmp.stat().st_size >= WRITEBACK_BYTES:
+        if not deferred or tmp.stat().st_size >= START_WRITEBACK_BYTES:
             with open(tmp, "rb+") as fh:
                 (start_writeback if deferred else os.fsync)(fh.fileno())
         os.replace(tmp, path)
