@@ -81,39 +81,23 @@ def _deferred(path: str | os.PathLike[str]) -> bool:
     return any(p.startswith(key) or os.path.join(p, "") == key for key in _DEFERRED)
 
 
-def _sync_file_range():
-    """libc's ``sync_file_range`` (Linux), or None."""
+def _libc(name: str, argtypes: tuple):
+    """The Linux libc function ``name`` with its argument types, or None (other systems, an old libc)."""
     if not sys.platform.startswith("linux"):
         return None
     try:
         libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
-        fn = libc.sync_file_range
+        fn = getattr(libc, name)
     except (OSError, AttributeError):
         return None
-    fn.argtypes = (ctypes.c_int, ctypes.c_int64, ctypes.c_int64, ctypes.c_uint)
+    fn.argtypes = argtypes
     fn.restype = ctypes.c_int
     return fn
 
 
-_SYNC_FILE_RANGE = _sync_file_range()
+_SYNC_FILE_RANGE = _libc("sync_file_range", (ctypes.c_int, ctypes.c_int64, ctypes.c_int64, ctypes.c_uint))
 _SYNC_FILE_RANGE_WRITE = 2  # start write-out of dirty pages, do not wait
-
-
-def _syncfs():
-    """libc's ``syncfs`` (Linux), or None."""
-    if not sys.platform.startswith("linux"):
-        return None
-    try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
-        fn = libc.syncfs
-    except (OSError, AttributeError):
-        return None
-    fn.argtypes = (ctypes.c_int,)
-    fn.restype = ctypes.c_int
-    return fn
-
-
-_SYNCFS = _syncfs()
+_SYNCFS = _libc("syncfs", (ctypes.c_int,))
 
 
 def start_writeback(fd: int) -> None:
