@@ -1,5 +1,6 @@
 """The runner: skip what is current, re-run what changed, resume after a crash with the same hashes."""
 
+import os
 import subprocess
 import sys
 import textwrap
@@ -241,3 +242,48 @@ def test_a_caller_that_stops_early_stops_the_workers():
     assert next(results) in {i * i for i in range(50)}
     results.close()
     assert _children() == []
+
+
+def _in_group(pgid: int) -> list[int]:
+    """Live processes of process group ``pgid``."""
+    import os
+
+    found = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                if os.getpgid(int(entry)) == pgid:
+                    found.append(int(entry))
+            except ProcessLookupError:
+                pass
+    return found
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc"), reason="lists processes through /proc")
+def test_ctrl_c_stops_an_ingest_quietly_and_leaves_no_worker(tmp_path):
+    """SIGINT to the process group mid-run (Ctrl-C in a terminal): the CLI exits at once, its workers too, and
+    none of them prints a traceback; the root holds no half-committed unit."""
+    import os
+    import signal
+    import time
+
+    import numpy as np
+
+    from grabdata.io.c3d_writer import write_c3d
+
+    rng = np.random.default_rng(1)
+    for i in range(60):
+        write_c3d(tmp_path / "cap" / "s1" / f"mug_lift_{i + 1}.c3d", rng.uniform(-500, 500, (3000, 30, 3)), [f"M{j}" for j in range(30)], 120.0)
+    cmd = [sys.executable, "-c", "from grabdata.cli import app; app()", "ingest", str(tmp_path / "cap"), "--root", str(tmp_path / "root"), "--workers", "2"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    deadline = time.monotonic() + 60
+    while not (tmp_path / "root" / ".staging").exists() and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.01)
+    time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode in (130, 0), err  # 130: interrupted (0: a fast machine finished first)
+    assert "Traceback" not in err, err  # neither the driver nor a worker prints one
+    assert _in_group(proc.pid) == []  # its workers are gone
+    if (tmp_path / "root" / "manifest.json").exists():
+        assert Store(tmp_path / "root").validate() == []

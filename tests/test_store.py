@@ -326,6 +326,11 @@ def test_a_batch_is_made_durable_with_one_syncfs_and_a_few_paths_with_an_fsync_e
         atomic.fsync_paths(files + [tmp_path / "missing.bin"])
     with pytest.raises(FileNotFoundError):
         atomic.fsync_paths([tmp_path / "missing.bin"])
+    monkeypatch.setattr(atomic, "_SYNCFS", lambda fd: (syncs.append(fd), -1)[1])  # syncfs failed: an fsync each
+    seen.clear()
+    atomic.fsync_paths(files)
+    assert sorted(seen) == sorted(os.path.realpath(f) for f in files)
+    monkeypatch.setattr(atomic, "_SYNCFS", lambda fd: (syncs.append(os.path.realpath(f"/proc/self/fd/{fd}")), real(fd))[1])
 
     syncs.clear(), seen.clear()
     with atomic.SyncAhead() as ahead:  # syncfs here: kept for wait(), synced in one go

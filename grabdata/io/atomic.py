@@ -196,15 +196,22 @@ def _syncfs_all(paths: list[str]) -> bool:
 
 
 class SyncAhead:
-    """fsyncs started as soon as files are complete, on background threads, and waited for all at once.
+    """Files made durable as they are handed over, and waited for all at once.
 
     The runner hands over each finished unit's staged files while the next
-    units compute; an fsync mostly waits for the disk, so the waits overlap
-    the work instead of adding up at the commit (a folder of 50 small C3D
-    files: the commit's fsyncs of their 150 outputs took ~67 ms on their own,
-    an eighth of the whole ingest). :meth:`wait` returns once every file
-    handed over is durable, raising the first error. Usable as a context
-    manager; its threads end with it.
+    units compute. :meth:`wait` returns once every file handed over is
+    durable, raising the first error. Usable as a context manager; its
+    threads end with it. Two ways, by what the OS offers:
+
+    * with ``syncfs`` (Linux): the paths are kept, and :meth:`wait` makes them
+      durable together (:func:`fsync_paths`: one syncfs for a batch). The
+      writers started each large file's write-back when it was complete, so
+      the disk has worked while the units computed;
+    * without: each unit's files are fsynced on background threads at once;
+      an fsync mostly waits for the disk, so the waits overlap the work
+      instead of adding up at the commit (a folder of 50 small C3D files: the
+      commit's fsyncs of their 150 outputs took ~67 ms on their own, an
+      eighth of the whole ingest).
     """
 
     def __init__(self, threads: int = SYNC_AHEAD_THREADS) -> None:

@@ -157,6 +157,8 @@ def _serve(conn, share: int) -> None:
         fn, a = task
         try:
             reply = (True, fn(*a))
+        except KeyboardInterrupt:  # Ctrl-C reaches the whole process group: the driver stops the run
+            return
         except BaseException as exc:  # sent back: the driver decides
             reply = (False, (exc, traceback.format_exc()))
         try:
@@ -164,6 +166,8 @@ def _serve(conn, share: int) -> None:
         except (pickle.PicklingError, TypeError, AttributeError) as exc:  # a result or an exception that does not pickle
             conn.send((False, (RuntimeError(f"{fn.__name__}: its {'result' if reply[0] else 'exception'} cannot be sent "
                                             f"back from the worker ({exc})"), traceback.format_exc())))
+        except OSError:  # the driver is gone (stopped, or killed): nothing left to do
+            return
 
 
 def _send_quietly(conn, message) -> None:
