@@ -306,7 +306,8 @@ def test_ensure_dir_makes_missing_folders_and_leaves_existing_ones(tmp_path, mon
 @pytest.mark.skipif(not os.path.isdir("/proc/self/fd"), reason="needs /proc to name fsynced files")
 def test_a_batch_is_made_durable_with_one_syncfs_and_a_few_paths_with_an_fsync_each(tmp_path, monkeypatch):
     """fsync_paths: SYNCFS_MIN_PATHS or more paths on one file system → one syncfs and no fsync; fewer → an fsync
-    each; a missing path raises either way; without syncfs (other systems), SyncAhead fsyncs on its threads."""
+    each; a missing path raises either way; where syncfs fails, or without it (other systems, where the runner
+    syncs ahead with SyncAhead), an fsync each."""
     from grabdata.io import atomic
 
     if atomic._SYNCFS is None:
@@ -332,15 +333,10 @@ def test_a_batch_is_made_durable_with_one_syncfs_and_a_few_paths_with_an_fsync_e
     assert sorted(seen) == sorted(os.path.realpath(f) for f in files)
     monkeypatch.setattr(atomic, "_SYNCFS", lambda fd: (syncs.append(os.path.realpath(f"/proc/self/fd/{fd}")), real(fd))[1])
 
+    assert atomic.batch_sync()
     syncs.clear(), seen.clear()
-    with atomic.SyncAhead() as ahead:  # syncfs here: kept for wait(), synced in one go
-        ahead.add(files[:4])
-        ahead.add(files[4:] + [tmp_path])
-        assert syncs == [] and seen == []
-        ahead.wait()
-        assert len(syncs) == 1 and seen == []
     monkeypatch.setattr(atomic, "_SYNCFS", None)  # elsewhere: fsynced ahead on the threads
-    syncs.clear()
+    assert not atomic.batch_sync()
     with atomic.SyncAhead() as ahead:
         ahead.add(files)
         ahead.wait()
@@ -348,8 +344,9 @@ def test_a_batch_is_made_durable_with_one_syncfs_and_a_few_paths_with_an_fsync_e
 
 
 def test_an_ingest_commit_is_one_syncfs_and_its_large_files_start_their_writeback_when_written(tmp_path, monkeypatch):
-    """The runner's commit of many staged files: one syncfs for their bytes, and the large ones (the markers
-    Parquet, the MCAP) had their write-back started by the writer; the root validates."""
+    """The runner's commit of many staged files: one syncfs for their bytes and their folders (no file fsynced on
+    its own), and the large ones (the markers Parquet, the MCAP) had their write-back started by the writer; the
+    root validates."""
     from grabdata.io import atomic
     from grabdata.io.c3d_writer import write_c3d
     from grabdata.pipeline.executors import LocalExecutor
@@ -366,8 +363,31 @@ def test_an_ingest_commit_is_one_syncfs_and_its_large_files_start_their_writebac
     real_sync, real_start = atomic._SYNCFS, atomic.start_writeback
     monkeypatch.setattr(atomic, "_SYNCFS", lambda fd: (syncs.append(fd), real_sync(fd))[1])
     monkeypatch.setattr(atomic, "start_writeback", lambda fd: (started.append(os.fstat(fd).st_size), real_start(fd)))
+    seen = _record_fsyncs(monkeypatch)
     report = run_stage("ingest", Store(tmp_path / "root"), {"sources": [str(tmp_path / "cap")]}, executor=LocalExecutor(1), progress=False)
     assert len(report.ran) == 4
     assert len(syncs) >= 1
+    assert not [p for p in seen if p.endswith((".parquet", ".mcap"))], seen  # only the manifest is fsynced alone
     assert sum(1 for n in started if n >= atomic.START_WRITEBACK_BYTES) >= 8  # markers + MCAP of each file
     assert Store(tmp_path / "root").validate() == []
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self/fd"), reason="needs /proc to name fsynced files")
+def test_without_syncfs_the_runner_fsyncs_each_staged_file_ahead_of_the_commit(tmp_path, monkeypatch):
+    """Other systems (no syncfs): every output is fsynced on its own, and the root validates."""
+    from grabdata.io import atomic
+    from grabdata.io.c3d_writer import write_c3d
+    from grabdata.pipeline.executors import LocalExecutor
+    from grabdata.pipeline.runner import run_stage
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    for i in range(3):
+        write_c3d(tmp_path / "cap" / "s1" / f"mug_lift_{i + 1}.c3d", rng.uniform(-500, 500, (200, 10, 3)), [f"M{j}" for j in range(10)], 120.0)
+    monkeypatch.setattr(atomic, "_SYNCFS", None)
+    seen = _record_fsyncs(monkeypatch)
+    run_stage("ingest", Store(tmp_path / "root"), {"sources": [str(tmp_path / "cap")]}, executor=LocalExecutor(1), progress=False)
+    store = Store(tmp_path / "root")
+    synced = {os.path.basename(p) for p in seen}
+    assert {os.path.basename(a.path) for a in store.artifacts().values()} <= synced  # staged names are the same
+    assert store.validate() == []

@@ -32,7 +32,7 @@ from collections.abc import Iterable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-__all__ = ["atomic_path", "atomic_write_buffers", "atomic_write_bytes", "write_buffers", "deferred_sync", "ensure_dir", "fsync_dir", "fsync_file", "fsync_paths", "start_writeback", "temp_name",
+__all__ = ["atomic_path", "atomic_write_buffers", "atomic_write_bytes", "batch_sync", "write_buffers", "deferred_sync", "ensure_dir", "fsync_dir", "fsync_file", "fsync_paths", "start_writeback", "temp_name",
            "SyncAhead", "WritebackPacer"]
 
 # Threads fsyncing a batch of files at once (fsync_paths).
@@ -184,6 +184,12 @@ def fsync_paths(paths: Iterable[str | os.PathLike[str]]) -> None:
         list(pool.map(_fsync_path, unique))
 
 
+def batch_sync() -> bool:
+    """Whether :func:`fsync_paths` makes a batch durable with one syncfs here (Linux): then a caller gains
+    nothing by fsyncing files ahead of it (:class:`SyncAhead`), since the writers started their write-back."""
+    return _SYNCFS is not None
+
+
 def _syncfs_all(paths: list[str]) -> bool:
     """One syncfs of the file system holding every one of ``paths``; False when they span several or it failed."""
     if len({os.stat(p).st_dev for p in paths}) != 1:
@@ -196,49 +202,32 @@ def _syncfs_all(paths: list[str]) -> bool:
 
 
 class SyncAhead:
-    """Files made durable as they are handed over, and waited for all at once.
+    """fsyncs started as soon as files are complete, on background threads, and waited for all at once.
 
     The runner hands over each finished unit's staged files while the next
-    units compute. :meth:`wait` returns once every file handed over is
-    durable, raising the first error. Usable as a context manager; its
-    threads end with it. Two ways, by what the OS offers:
-
-    * with ``syncfs`` (Linux): the paths are kept, and :meth:`wait` makes them
-      durable together (:func:`fsync_paths`: one syncfs for a batch). The
-      writers started each large file's write-back when it was complete, so
-      the disk has worked while the units computed;
-    * without: each unit's files are fsynced on background threads at once;
-      an fsync mostly waits for the disk, so the waits overlap the work
-      instead of adding up at the commit (a folder of 50 small C3D files: the
-      commit's fsyncs of their 150 outputs took ~67 ms on their own, an
-      eighth of the whole ingest).
+    units compute; an fsync mostly waits for the disk, so the waits overlap
+    the work instead of adding up at the commit (a folder of 50 small C3D
+    files: the commit's fsyncs of their 150 outputs took ~67 ms on their own,
+    an eighth of the whole ingest). :meth:`wait` returns once every file
+    handed over is durable, raising the first error. Usable as a context
+    manager; its threads end with it. Where :func:`batch_sync` holds, the
+    runner needs none: the commit's one syncfs covers the files.
     """
 
     def __init__(self, threads: int = SYNC_AHEAD_THREADS) -> None:
         self._threads = threads
         self._pool: ThreadPoolExecutor | None = None
         self._jobs: list = []
-        self._batch: list[str] = []
 
     def add(self, paths: Iterable[str | os.PathLike[str]]) -> None:
         """Start fsyncing ``paths`` (files or folders) now, one after the other on one thread (a unit's few
-        files: a job per file cost the driver more in futures than the fsyncs it overlapped).
-
-        Where the OS has syncfs they are kept for :meth:`wait` instead, which
-        makes them durable with one (see :func:`fsync_paths`): the writers
-        started their write-back already, so nothing is left to overlap.
-        """
-        if _SYNCFS is not None:
-            self._batch.extend(os.fspath(p) for p in paths)
-            return
+        files: a job per file cost the driver more in futures than the fsyncs it overlapped)."""
         if self._pool is None:
             self._pool = ThreadPoolExecutor(self._threads, thread_name_prefix="grabdata-sync-ahead")
         self._jobs.append(self._pool.submit(_fsync_all, list(paths)))
 
     def wait(self) -> None:
         """Block until every path handed over so far is durable."""
-        batch, self._batch = self._batch, []
-        fsync_paths(batch)
         jobs, self._jobs = self._jobs, []
         for job in jobs:  # each waited for, so that none is still running when one raised
             job.exception()
@@ -250,7 +239,6 @@ class SyncAhead:
             self._pool.shutdown(wait=True)
             self._pool = None
         self._jobs = []
-        self._batch = []
 
     def __enter__(self) -> SyncAhead:
         return self

@@ -8,6 +8,7 @@ ends with the same manifest as an uninterrupted run.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import time
 import tomllib
@@ -20,7 +21,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from grabdata import __version__
 from grabdata.errors import InputError
-from grabdata.io.atomic import SyncAhead
+from grabdata.io.atomic import SyncAhead, batch_sync
 from grabdata.pipeline.executors import Executor, LocalExecutor
 from grabdata.pipeline.stage import Stage, WorkUnit, get_stage, run_unit
 from grabdata.store import Store, hash_config
@@ -109,14 +110,17 @@ def run_stage(
                 TextColumn("{task.fields[last]}"),
                 disable=not progress or not todo,
                 transient=False,
-            ) as bar, SyncAhead() as ahead:
+            ) as bar, (contextlib.nullcontext() if batch_sync() else SyncAhead()) as ahead:
+                # with a batch sync (Linux's syncfs) the commit makes its files durable in one go; else they
+                # are fsynced ahead, while the next units run
                 task = bar.add_task(stage.name, total=len(todo), last="")
                 pending: list = []
                 last_commit = time.monotonic()
 
                 def commit() -> None:
-                    ahead.wait()
-                    store.commit_many(pending, cleanup=False, files_synced=True)
+                    if ahead is not None:
+                        ahead.wait()
+                    store.commit_many(pending, cleanup=False, files_synced=ahead is not None)
 
                 for result in executor.map_unordered(run_unit, args):
                     if result.error is not None:
@@ -129,8 +133,8 @@ def run_stage(
                             for a in result.artifacts
                         ]
                         pending.append((Path(result.staged), artifacts, (stage.name, unit.key)))
-                        # durable while the next units run, instead of all at the commit
-                        ahead.add(os.path.join(result.staged, a.path) for a in artifacts)
+                        if ahead is not None:  # durable while the next units run, instead of all at the commit
+                            ahead.add(os.path.join(result.staged, a.path) for a in artifacts)
                         report.ran.append(result.key)
                     if pending and time.monotonic() - last_commit >= commit_every:
                         commit()
