@@ -38,7 +38,6 @@ frames split evenly between ceil(rows / PAGE_ROWS) pages.
 
 from __future__ import annotations
 
-import base64
 import functools
 import math
 import os
@@ -49,7 +48,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
-from grabdata import __version__, schema
+from grabdata import schema
 from grabdata.errors import SchemaError
 from grabdata.ingest.tables import label_dictionary, markers_row_groups
 from grabdata.io import parquet
@@ -139,24 +138,21 @@ def _layouts(codec: str | None) -> tuple[pe.FileLayout, pe.FileLayout]:
     if codec not in SUPPORTED_CODECS:
         raise ValueError(f"markers encoder: codec {codec!r} not supported; one of {SUPPORTED_CODECS}")
     arrow_schema = _checked_schema()
-    meta = arrow_schema.metadata or {}
-    key_value = tuple(meta.items()) + ((b"ARROW:schema", base64.b64encode(arrow_schema.serialize().to_pybytes())),)
+    key_value = pe.arrow_key_value(arrow_schema)
+    # the codecs of grabdata's writer policy (flat columns: a leaf's path is its name)
+    options = parquet.column_options(arrow_schema, schema.load("markers"), codec=codec)
     out = []
     for plain_frames in (False, True):
         cols = []
-        for name, kind, nullable, physical, converted, logical, _ in _COLUMNS:
-            if codec is None:
-                c = parquet.FLOAT32_CODEC if kind == pa.float32() else parquet.PARQUET_OPTIONS["compression"]
-            else:
-                c = codec
-            cid = pe.codec_id(c)
+        for name, _, nullable, physical, converted, logical, _ in _COLUMNS:
+            cid = pe.codec_id(options["compression"][name])
             encodings = _PLAIN_FRAMES if plain_frames and name in ("frame", "time") else _ENCODINGS[name]
             cols.append(pe.Column(
                 name=name, physical=physical, repetition=pe.Repetition.OPTIONAL if nullable else pe.Repetition.REQUIRED,
                 converted=converted, logical=logical, codec=cid,
-                level=parquet.PARQUET_OPTIONS["compression_level"] if cid == pe.Codec.ZSTD else None,
+                level=options["compression_level"].get(name) if cid == pe.Codec.ZSTD else None,
                 signed=logical is None, encodings=encodings))
-        out.append(pe.FileLayout(tuple(cols), key_value, f"grabdata version {__version__}"))
+        out.append(pe.FileLayout(tuple(cols), key_value, pe.CREATED_BY))
     return out[0], out[1]
 
 

@@ -30,12 +30,15 @@ tuples; a ``bytes`` value of type STRUCT is taken as an already encoded struct
 
 from __future__ import annotations
 
+import base64
 import struct as _struct
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import pyarrow as pa
+
+from grabdata import __version__
 
 __all__ = [
     "BOOL", "BYTE", "I16", "I32", "I64", "DOUBLE", "BINARY", "LIST", "STRUCT",
@@ -44,6 +47,9 @@ __all__ = [
     "Group", "Column", "Page", "Compressed", "ChunkStats", "FileLayout", "Assembler", "codec_id", "rle_run", "bit_width",
     "levels_v1", "data_page_header", "dictionary_page_header", "statistics",
 ]
+
+# The writer named in every file's footer.
+CREATED_BY = f"grabdata version {__version__}"
 
 # Thrift compact type ids (BOOL is written as 1 = true / 2 = false in the field header)
 BOOL, BYTE, I16, I32, I64, DOUBLE, BINARY, LIST, STRUCT = 1, 3, 4, 5, 6, 7, 8, 9, 12
@@ -361,6 +367,12 @@ class ChunkStats:
     min: bytes | None
     max: bytes | None
     null_count: int = 0
+
+
+def arrow_key_value(arrow_schema: pa.Schema) -> tuple[tuple[bytes, bytes], ...]:
+    """The key-value metadata pyarrow writes for ``arrow_schema``: the schema's own pairs, then ``ARROW:schema``
+    (its IPC serialisation, base64), from which readers restore Arrow types such as dictionaries."""
+    return tuple((arrow_schema.metadata or {}).items()) + ((b"ARROW:schema", base64.b64encode(arrow_schema.serialize().to_pybytes())),)
 
 
 @dataclass

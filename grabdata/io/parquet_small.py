@@ -50,7 +50,6 @@ exactly as ``schema.validate`` does (it is what runs then).
 
 from __future__ import annotations
 
-import base64
 import dataclasses
 import os
 import struct
@@ -58,7 +57,6 @@ from dataclasses import dataclass
 
 import pyarrow as pa
 
-from grabdata import __version__
 from grabdata import schema as schemas
 from grabdata.errors import SchemaError
 from grabdata.io import parquet
@@ -172,9 +170,8 @@ def _plan(schema: schemas.Schema, codec: str | None) -> _Plan:
     if problems:
         raise UnsupportedTable(f"schema {schema.tag}: not encoded by grabdata.io.parquet_small (string, int32, int64, float32, "
                                f"float64, bool and list<string> columns): " + "; ".join(problems))
-    meta = arrow_schema.metadata or {}
-    key_value = tuple(meta.items()) + ((b"ARROW:schema", base64.b64encode(arrow_schema.serialize().to_pybytes())),)
-    layout = pe.FileLayout(tuple(columns), key_value, f"grabdata version {__version__}")
+    key_value = pe.arrow_key_value(arrow_schema)
+    layout = pe.FileLayout(tuple(columns), key_value, pe.CREATED_BY)
     empty = pe.FileLayout(tuple(dataclasses.replace(c, encodings=(pe.Encoding.RLE,)) for c in columns), key_value, layout.created_by)
     if len(_PLANS) >= PLAN_CACHE_SIZE:  # schemas made at run time (tests) must not pile up: a plan holds its schema
         _PLANS.clear()
