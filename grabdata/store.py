@@ -113,9 +113,9 @@ class Artifact:
 def manifest_bytes(artifacts: dict[str, Artifact]) -> bytes:
     """The manifest document: sorted keys, one line per artifact (diffable, and deterministic).
 
-    Each entry goes through json's C encoder (``indent`` would send the whole
-    document through the pure-Python one: ~10 ms for 150 artifacts, a tenth of
-    the driver's work in a 50-file ingest, rewritten at every commit).
+    Each entry goes through json's C encoder (``indent`` sends the whole
+    document through the pure-Python one: 150 artifacts took 1.3 ms that way,
+    0.8 ms this way, at every commit).
     """
     dumps = json.JSONEncoder(sort_keys=True, separators=(", ", ": ")).encode
     lines = [f"  {dumps(rel)}: {dumps(artifacts[rel].to_json())}" for rel in sorted(artifacts)]

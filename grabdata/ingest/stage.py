@@ -107,9 +107,12 @@ def run_ingest(unit: WorkUnit, staging: Path, params: Mapping[str, Any]) -> tupl
 
     codec = params.get("parquet_codec", PARQUET_CODEC) or None
 
+    def parquet_rel(name: str) -> str:
+        return f"{partition_dir(name, ident)}/{seq}.parquet"
+
     def table_out(name: str, table) -> None:
         s = schema.load(name)
-        rel = f"{partition_dir(name, ident)}/{seq}.parquet"
+        rel = parquet_rel(name)
         if isinstance(table, pa.Table):
             parquet.write_table(table, staging / rel, s, codec=codec)
         else:
@@ -120,7 +123,7 @@ def run_ingest(unit: WorkUnit, staging: Path, params: Mapping[str, Any]) -> tupl
         # one row: encoded by parquet_small (~3x less time than pyarrow's writer), which declines what it does not encode;
         # in ``codec`` like every table here (uncompressed would save ~0.03 ms for the same size: its pages are a few bytes)
         s = schema.load("sequences")
-        rel = f"{partition_dir('sequences', ident)}/{seq}.parquet"
+        rel = parquet_rel("sequences")
         digest = content_hasher()
         try:
             parquet_small.write_table(table, staging / rel, s, codec=codec, hasher=digest)
@@ -133,10 +136,10 @@ def run_ingest(unit: WorkUnit, staging: Path, params: Mapping[str, Any]) -> tupl
 
     def write_tables() -> None:
         if codec in markers_parquet.SUPPORTED_CODECS:
-            # encoded straight from the recording's arrays (~5x faster than building and writing an Arrow table;
-            # the same table read back: grabdata/ingest/markers_parquet.py)
+            # encoded straight from the recording's arrays (2-3x faster than building and writing an Arrow table,
+            # tools/bench/markers_parquet.py; the same table read back: grabdata/ingest/markers_parquet.py)
             s = schema.load("markers")
-            rel = f"{partition_dir('markers', ident)}/{seq}.parquet"
+            rel = parquet_rel("markers")
             digest = content_hasher()
             markers_parquet.write_markers(rec, seq, staging / rel, codec=codec, hasher=digest)
             outputs.append(artifact(rel, "markers", s.tag, digest))
